@@ -1,0 +1,1 @@
+"""Evaluation: the VoD protocol, grounding accuracy, KITTI-format I/O."""

@@ -1,0 +1,1 @@
+"""TSFormer and its ablation variants (pure PyTorch)."""
