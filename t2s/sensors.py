@@ -1,0 +1,35 @@
+"""Sensor-set strings used across configs, data and model: ``C``, ``L``, ``R5``, ``C+L+R5`` ...
+
+``C`` camera, ``L`` LiDAR, ``R``/``R1``/``R3``/``R5`` radar with 1, 3 or 5 accumulated scans
+(``R`` alone means ``R5``, the paper's default).
+"""
+from __future__ import annotations
+
+MODALITIES = ("camera", "lidar", "radar")
+_TOKENS = {"C": "camera", "L": "lidar"}
+
+
+def parse_sensors(spec: str) -> tuple[tuple[str, ...], int]:
+    """``"C+L+R5"`` -> (("camera", "lidar", "radar"), 5). Order is always camera, lidar, radar.
+
+    Raises ValueError naming the bad token; an empty set is an error.
+    """
+    found, radar_scans = set(), 5
+    for tok in str(spec).replace(" ", "").upper().split("+"):
+        if tok in _TOKENS:
+            found.add(_TOKENS[tok])
+        elif tok in ("R", "R1", "R3", "R5"):
+            found.add("radar")
+            radar_scans = int(tok[1:]) if len(tok) > 1 else 5
+        else:
+            raise ValueError(f"unknown sensor token {tok!r} in {spec!r}: use C, L, R1, R3, R5 "
+                             f"joined by '+', e.g. 'C+L+R5'")
+    if not found:
+        raise ValueError(f"empty sensor set {spec!r}")
+    return tuple(m for m in MODALITIES if m in found), radar_scans
+
+
+def format_sensors(modalities, radar_scans: int = 5) -> str:
+    """Inverse of :func:`parse_sensors`."""
+    tokens = {"camera": "C", "lidar": "L", "radar": f"R{radar_scans}"}
+    return "+".join(tokens[m] for m in MODALITIES if m in modalities)
