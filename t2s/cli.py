@@ -1,4 +1,4 @@
-"""``python -m t2s <command>``: one subcommand per module, imported only when used.
+"""t2s: multi-sensor 3D visual grounding workbench (one subcommand per module, imported when used).
 
 Each command module defines ``add_arguments(parser)`` and ``run(args) -> int``.
 """
