@@ -1,0 +1,293 @@
+"""Torch dataset over the frames of one split, augmentation, and the batch collate.
+
+Sample -> batch layout is the contract of docs/interfaces.md ("Batch").
+
+Conventions and choices
+* Pixel coordinates are continuous with pixel ``i`` covering ``[i, i + 1)`` (its centre at
+  ``i + 0.5``), the convention of ``grid_sample(align_corners=False)`` used by the camera
+  sampler. Under it a resize by ``(sx, sy)`` is ``u' = sx * u`` and a horizontal mirror of an
+  image ``W`` wide is ``u' = W - u``, so both fold exactly into ``lidar2img``.
+* Random flip: mirror about the LiDAR x axis (``y -> -y``; the x-z plane), as the VoD /
+  mmdet3d "horizontal" BEV flip. Boxes: ``y -> -y``, ``yaw -> -yaw``; LiDAR and radar points:
+  ``y -> -y``; the radar radial velocities ``v_r`` and ``v_r_compensated`` are radial scalars
+  and a mirror keeps every range and range rate, so they are unchanged; the image is mirrored
+  horizontally and ``lidar2img`` becomes ``M_img @ lidar2img @ M_pts`` (``M_pts`` mirrors the
+  points back, ``M_img`` mirrors the pixels), so a flipped point projects onto the flipped
+  image where the original point projected onto the original image. The camera is not on
+  the LiDAR x axis, so this is the mirror image of a slightly different camera pose; the
+  composed ``lidar2img`` is exact for that pose, which is all the model uses.
+* Range filtering: points outside ``point_range`` in x, y or z are dropped; boxes are kept
+  when their BEV centre lies inside the x-y range (mmdet3d's object range filter).
+* Augmentation randomness comes from ``numpy.random.default_rng([seed, epoch, index])``:
+  the same (seed, epoch, index) always gives the same sample, so a resumed run sees exactly
+  the data an uninterrupted one would, without saving worker RNG states.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from ..errors import DataError
+from ..sensors import parse_sensors
+from .kitti import VOD_CLASSES
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+CLASS_INDEX = {c: i for i, c in enumerate(VOD_CLASSES)}
+
+
+# -- pure transforms (numpy) --------------------------------------------------------------------
+def flip_points_y(points) -> np.ndarray:
+    """Mirror points (N, D>=3) about the LiDAR x axis: y -> -y; other columns unchanged."""
+    out = np.array(points, dtype=np.float32, copy=True)
+    out[:, 1] = -out[:, 1]
+    return out
+
+
+def flip_boxes(boxes) -> np.ndarray:
+    """Mirror LiDAR boxes (K, 7): y -> -y, yaw -> -yaw (wrapped to [-pi, pi))."""
+    out = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
+    out[:, 1] = -out[:, 1]
+    out[:, 6] = np.mod(-out[:, 6] + np.pi, 2 * np.pi) - np.pi
+    return out.astype(np.float32)
+
+
+def flip_lidar2img(lidar2img, width: float) -> np.ndarray:
+    """lidar2img (4, 4) of the mirrored scene and image: ``M_img(W) @ lidar2img @ M_pts``."""
+    m_pts = np.diag([1.0, -1.0, 1.0, 1.0])
+    m_img = np.eye(4)
+    m_img[0, 0], m_img[0, 2] = -1.0, float(width)  # u*d -> (W - u)*d
+    return m_img @ np.asarray(lidar2img, dtype=np.float64) @ m_pts
+
+
+def scale_lidar2img(lidar2img, sx: float, sy: float) -> np.ndarray:
+    """lidar2img (4, 4) of an image resized by (sx, sy): ``diag(sx, sy, 1, 1) @ lidar2img``."""
+    return np.diag([sx, sy, 1.0, 1.0]) @ np.asarray(lidar2img, dtype=np.float64)
+
+
+def project(points, lidar2img):
+    """LiDAR points (N, 3+) -> pixels (N, 2) and depth (N,) through a 4x4 lidar2img."""
+    p = np.asarray(points, dtype=np.float64)[:, :3]
+    hom = np.concatenate([p, np.ones((len(p), 1))], 1) @ np.asarray(lidar2img).T  # (N, 4)
+    depth = hom[:, 2]
+    return hom[:, :2] / np.where(np.abs(depth) < 1e-9, 1e-9, depth)[:, None], depth
+
+
+def in_range_points(points, point_range) -> np.ndarray:
+    """(N,) bool: x, y, z inside [min, max) of point_range (6,)."""
+    r = np.asarray(point_range, dtype=np.float64)
+    p = np.asarray(points)[:, :3]
+    return np.all((p >= r[:3]) & (p < r[3:]), axis=1)
+
+
+def in_range_boxes(boxes, point_range) -> np.ndarray:
+    """(K,) bool: BEV centre inside the x-y range."""
+    r = np.asarray(point_range, dtype=np.float64)
+    b = np.asarray(boxes).reshape(-1, 7)
+    return (b[:, 0] >= r[0]) & (b[:, 0] < r[3]) & (b[:, 1] >= r[1]) & (b[:, 1] < r[4])
+
+
+def resize_image(image: torch.Tensor, scale: float):
+    """(3, H, W) float -> resized image and the exact factors (sx, sy) after rounding."""
+    _, H, W = image.shape
+    h, w = max(1, int(round(H * scale))), max(1, int(round(W * scale)))
+    if (h, w) == (H, W):
+        return image, 1.0, 1.0
+    out = F.interpolate(image[None], size=(h, w), mode="bilinear", align_corners=False,
+                        antialias=scale < 1.0)[0]
+    return out, w / W, h / H
+
+
+def _normalise(image_uint8: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB -> (3, H, W) float32 ImageNet-normalised."""
+    t = torch.from_numpy(np.ascontiguousarray(image_uint8)).permute(2, 0, 1).float() / 255.0
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    return (t - mean) / std
+
+
+# -- datasets ---------------------------------------------------------------------------------------
+class GroundingDataset(Dataset):
+    """Frames of one split of a VoD-layout root -> sample dicts (see :func:`collate`).
+
+    ``train=True`` turns on the random flip (probability ``flip_prob``) and the LiDAR point
+    subsampling (``max_lidar_points``); range filtering applies in both modes when
+    ``range_filter``. Call :meth:`set_epoch` once per epoch (the engine does).
+    """
+
+    def __init__(self, root, split: str, sensors: str = "C+L+R5",
+                 point_range=(0.0, -25.6, -3.0, 51.2, 25.6, 2.0), image_scale: float = 1.0,
+                 train: bool = False, flip_prob: float = 0.5, range_filter: bool = True,
+                 max_lidar_points: int = 0, seed: int = 0, vod_root=None):
+        from .vod import VoDRoot
+
+        self.modalities, scans = parse_sensors(sensors)
+        self.root = vod_root if vod_root is not None else VoDRoot(root, radar=f"R{scans}")
+        if split not in self.root.splits:
+            raise DataError(f"{root}: split {split!r} not found (splits: "
+                            f"{', '.join(sorted(self.root.splits))})")
+        self.split = split
+        self.ids = list(self.root.splits[split])
+        if not self.ids:
+            raise DataError(f"{root}: split {split!r} is empty")
+        self.point_range = tuple(float(v) for v in point_range)
+        self.image_scale = float(image_scale)
+        self.train = bool(train)
+        self.flip_prob = float(flip_prob) if train else 0.0
+        self.range_filter = bool(range_filter)
+        self.max_lidar_points = int(max_lidar_points) if train else 0
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def rng(self, index: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch, int(index)])
+
+    def __getitem__(self, index: int) -> dict:
+        frame = self.root.frame(self.ids[index % len(self.ids)])
+        rng = self.rng(index)
+        flip = self.flip_prob > 0 and rng.random() < self.flip_prob
+        return make_sample(frame, self.modalities, self.point_range, self.image_scale, flip,
+                           self.range_filter, self.max_lidar_points, rng)
+
+
+def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
+                range_filter=True, max_lidar_points=0, rng=None) -> dict:
+    """One Frame -> sample dict of tensors (LiDAR frame), optionally flipped and filtered."""
+    boxes = np.asarray(frame.boxes, dtype=np.float32).reshape(-1, 7)
+    try:
+        labels = np.array([CLASS_INDEX[str(c)] for c in frame.classes], dtype=np.int64)
+    except KeyError as e:
+        raise DataError(f"frame {frame.frame_id}: class {e.args[0]!r} is not a VoD class "
+                        f"({', '.join(VOD_CLASSES)})") from None
+    lidar2img = np.asarray(frame.calib_lidar.sensor_to_img, dtype=np.float64)
+    sample = {"frame_id": str(frame.frame_id), "prompt": frame.prompt or "", "flipped": flip}
+
+    image = None
+    if "camera" in modalities:
+        image = _normalise(frame.image)
+        image, sx, sy = resize_image(image, image_scale)
+        lidar2img = scale_lidar2img(lidar2img, sx, sy)
+    else:
+        W, H = frame.image_size
+        sx = sy = image_scale
+        lidar2img = scale_lidar2img(lidar2img, sx, sy)
+        image_hw = (int(round(H * sy)), int(round(W * sx)))
+
+    lidar = np.asarray(frame.lidar, dtype=np.float32) if "lidar" in modalities else None
+    radar = np.asarray(frame.radar_lidar, dtype=np.float32) if "radar" in modalities else None
+    if range_filter:
+        if lidar is not None:
+            lidar = lidar[in_range_points(lidar, point_range)]
+        if radar is not None:
+            radar = radar[in_range_points(radar, point_range)]
+        keep = in_range_boxes(boxes, point_range)
+        boxes, labels = boxes[keep], labels[keep]
+    if lidar is not None and max_lidar_points and len(lidar) > max_lidar_points:
+        rng = rng if rng is not None else np.random.default_rng(0)
+        lidar = lidar[np.sort(rng.choice(len(lidar), max_lidar_points, replace=False))]
+
+    if flip:
+        boxes = flip_boxes(boxes)
+        if lidar is not None:
+            lidar = flip_points_y(lidar)
+        if radar is not None:
+            radar = flip_points_y(radar)  # v_r, v_r_comp (cols 4, 5) are radial: unchanged
+        width = image.shape[-1] if image is not None else image_hw[1]
+        lidar2img = flip_lidar2img(lidar2img, width)
+        if image is not None:
+            image = torch.flip(image, dims=[-1])
+
+    sample.update(
+        image=image,
+        image_hw=tuple(image.shape[-2:]) if image is not None else image_hw,
+        lidar2img=torch.from_numpy(lidar2img.astype(np.float32)),
+        lidar=torch.from_numpy(np.ascontiguousarray(lidar)) if lidar is not None else None,
+        radar=torch.from_numpy(np.ascontiguousarray(radar)) if radar is not None else None,
+        target={"boxes": torch.from_numpy(np.ascontiguousarray(boxes, dtype=np.float32)),
+                "labels": torch.from_numpy(labels)},
+    )
+    return sample
+
+
+class RepeatDataset(Dataset):
+    """``factor`` passes over ``dataset`` per epoch (mmdet's RepeatDataset).
+
+    Index ``i`` reads frame ``i % len(dataset)``; the augmentation seed uses ``i`` itself, so
+    the repeats of a frame within one epoch are augmented independently.
+    """
+
+    def __init__(self, dataset: GroundingDataset, factor: int):
+        if int(factor) < 1:
+            raise ValueError(f"RepeatDataset factor must be >= 1, got {factor}")
+        self.dataset, self.factor = dataset, int(factor)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.dataset.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return self.factor * len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict:
+        return self.dataset[index]  # GroundingDataset wraps the index itself
+
+    @property
+    def ids(self):
+        return self.dataset.ids
+
+
+def collate(samples: list) -> dict:
+    """List of sample dicts -> the batch of docs/interfaces.md.
+
+    Images of different sizes are zero-padded at the bottom/right to the largest (H, W);
+    ``image_hw`` is that padded size (``lidar2img`` needs no change for such padding).
+    """
+    if not samples:
+        raise ValueError("collate got an empty list of samples")
+    images = [s["image"] for s in samples]
+    if all(im is None for im in images):
+        batch_images = None
+        image_hw = tuple(max(s["image_hw"][i] for s in samples) for i in (0, 1))
+    elif any(im is None for im in images):
+        raise ValueError("collate: some samples have an image and some do not")
+    else:
+        H = max(im.shape[-2] for im in images)
+        W = max(im.shape[-1] for im in images)
+        batch_images = images[0].new_zeros((len(images), 3, H, W))  # (B, 3, H, W)
+        for i, im in enumerate(images):
+            batch_images[i, :, :im.shape[-2], :im.shape[-1]] = im
+        image_hw = (H, W)
+
+    def _list(key):
+        vals = [s[key] for s in samples]
+        return None if all(v is None for v in vals) else vals
+
+    return {
+        "images": batch_images,
+        "lidar2img": torch.stack([s["lidar2img"] for s in samples]),  # (B, 4, 4)
+        "image_hw": image_hw,
+        "lidar": _list("lidar"),
+        "radar": _list("radar"),
+        "prompts": [s["prompt"] for s in samples],
+        "targets": [s["target"] for s in samples],
+        "frame_ids": [s["frame_id"] for s in samples],
+    }
+
+
+def build_dataset(data_cfg, split: str, train: bool, seed: int = 0):
+    """GroundingDataset (wrapped in RepeatDataset for training) from a ``DataConfig``."""
+    ds = GroundingDataset(data_cfg.root, split, sensors=data_cfg.sensors,
+                          point_range=data_cfg.point_range, image_scale=data_cfg.image_scale,
+                          train=train, flip_prob=data_cfg.flip_prob,
+                          range_filter=data_cfg.range_filter,
+                          max_lidar_points=data_cfg.max_lidar_points, seed=seed)
+    if train and data_cfg.repeat > 1:
+        return RepeatDataset(ds, data_cfg.repeat)
+    return ds

@@ -1,0 +1,204 @@
+"""Checkpoints: atomic save, ``weights_only=True`` load, clear errors for bad files.
+
+A checkpoint is one ``torch.save`` file holding only tensors and primitive containers (so it
+loads with ``torch.load(weights_only=True)``, which never runs pickled code)::
+
+    {"format": "t2s-checkpoint", "version": 1,
+     "model": state_dict, "optimizer": state_dict | None, "scheduler": state_dict | None,
+     "step": int, "epoch": int, "batch_in_epoch": int, "train_time_s": float,
+     "sampler": {"seed": int, "epoch": int, "skip_batches": int},
+     "rng": {"torch": ByteTensor, "cuda": [ByteTensor] , "numpy": {...}, "python": [...]},
+     "config": Config.to_dict(), "extra": {...}}
+
+Writes go to a temporary file in the same folder, are flushed and fsynced, then renamed over
+the target (``os.replace`` is atomic on POSIX), so a crash mid-write leaves the previous
+checkpoint intact.
+"""
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+FORMAT = "t2s-checkpoint"
+VERSION = 1
+# keys that may differ between a checkpoint's config and the config resuming it
+RESUME_MAY_DIFFER = {
+    "train.max_steps", "train.time_budget_s", "train.log_every", "train.eval_every",
+    "train.ckpt_every", "train.eval_max_frames", "train.num_threads", "train.device",
+    "data.root", "data.num_workers", "eval.batch_size", "eval.drops", "eval.split",
+}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used; the message names the file and the problem."""
+
+
+# -- RNG states as weights_only-safe values ---------------------------------------------------
+def rng_state() -> dict:
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    py = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": [py[0], list(py[1]), py[2]],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"],
+                         n["has_gauss"], n["cached_gaussian"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# -- save / load ----------------------------------------------------------------------------------
+
+
+def save_checkpoint(path, *, model, optimizer=None, scheduler=None, step=0, epoch=0,
+                    batch_in_epoch=0, train_time_s=0.0, sampler=None, config=None,
+                    extra=None, rng=None) -> Path:
+    """Write a checkpoint atomically (temp file + fsync + rename). Returns the path."""
+    path = Path(path)
+    state = {
+        "format": FORMAT, "version": VERSION,
+        "model": {k: v.detach().cpu() for k, v in unwrap(model).state_dict().items()},
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "step": int(step), "epoch": int(epoch), "batch_in_epoch": int(batch_in_epoch),
+        "train_time_s": float(train_time_s),
+        "sampler": dict(sampler or {}),
+        "rng": rng if rng is not None else rng_state(),
+        "config": config if config is not None else {},
+        "extra": dict(extra or {}),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def resolve_checkpoint(path) -> Path:
+    """A checkpoint file, or a run folder holding ``checkpoint``."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "checkpoint"
+    if not p.is_file():
+        raise CheckpointError(f"{p}: checkpoint file not found")
+    return p
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Read a checkpoint with ``weights_only=True``; clear errors for bad or foreign files."""
+    p = resolve_checkpoint(path)
+    size = p.stat().st_size
+    if size == 0:
+        raise CheckpointError(f"{p}: checkpoint is empty (0 bytes; the write was interrupted?)")
+    try:
+        state = torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated zip, foreign pickle, unsupported globals ...
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if "zip" in msg.lower() or "eof" in msg.lower() or "central directory" in msg.lower():
+            why = "corrupt or truncated"
+        elif "weights_only" in msg or "Unsupported global" in msg:
+            why = "holds objects other than tensors and plain containers"
+        else:
+            why = "unreadable"
+        raise CheckpointError(f"{p}: checkpoint is {why} ({size} bytes): {msg}") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{p}: not a t2s checkpoint (no 'format': '{FORMAT}' entry)")
+    if state.get("version") != VERSION:
+        raise CheckpointError(f"{p}: checkpoint version {state.get('version')} is not "
+                              f"supported (this code reads version {VERSION})")
+    for key in ("model", "step", "config"):
+        if key not in state:
+            raise CheckpointError(f"{p}: checkpoint lacks the '{key}' entry")
+    state["path"] = str(p)
+    return state
+
+
+def unwrap(model):
+    """The module inside a DistributedDataParallel wrapper (or the model itself)."""
+    return model.module if hasattr(model, "module") and isinstance(
+        model, torch.nn.parallel.DistributedDataParallel) else model
+
+
+def load_model_state(model, state: dict) -> None:
+    """Strict load with an error listing missing / unexpected / mis-shaped keys."""
+    target = unwrap(model)
+    own = target.state_dict()
+    theirs = state["model"]
+    missing = sorted(set(own) - set(theirs))
+    unexpected = sorted(set(theirs) - set(own))
+    shapes = sorted(k for k in set(own) & set(theirs) if tuple(own[k].shape) != tuple(theirs[k].shape))
+    if missing or unexpected or shapes:
+        def few(keys):
+            return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
+        parts = []
+        if missing:
+            parts.append(f"missing {len(missing)} keys: {few(missing)}")
+        if unexpected:
+            parts.append(f"unexpected {len(unexpected)} keys: {few(unexpected)}")
+        if shapes:
+            parts.append("shape mismatch: " + few(
+                [f"{k} {tuple(theirs[k].shape)} vs model {tuple(own[k].shape)}" for k in shapes]))
+        raise CheckpointError(f"{state.get('path', '<checkpoint>')}: checkpoint does not match "
+                              f"the model built from this config ({'; '.join(parts)})")
+    target.load_state_dict(theirs, strict=True)
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(saved: dict, current: dict, ignore=RESUME_MAY_DIFFER) -> list:
+    """Dotted keys whose values differ between two config dicts (lists/tuples compared equal)."""
+    a, b = flatten(saved), flatten(current)
+
+    def norm(v):
+        return [norm(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        if k in ignore:
+            continue
+        if norm(a.get(k, "<absent>")) != norm(b.get(k, "<absent>")):
+            diffs.append(f"{k}: checkpoint {a.get(k, '<absent>')!r} vs now {b.get(k, '<absent>')!r}")
+    return diffs
+
+
+def check_resume_config(state: dict, current: dict) -> None:
+    diffs = config_differences(state["config"], current)
+    if diffs:
+        raise CheckpointError(
+            f"{state.get('path', '<checkpoint>')}: checkpoint was written with another config; "
+            f"resuming would not continue the same run. Differences: " + "; ".join(diffs[:8])
+            + (f" (+{len(diffs) - 8} more)" if len(diffs) > 8 else ""))
