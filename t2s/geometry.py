@@ -23,7 +23,7 @@ __all__ = [
     "wrap_angle", "to_homogeneous", "transform_points", "invert_transform",
     "yaw_lidar_from_rot", "rot_from_yaw_lidar", "alpha_from_rot",
     "camera_labels_to_lidar_boxes", "lidar_boxes_to_camera_labels",
-    "box_corners", "project_to_image", "boxes_to_2d", "points_in_boxes",
+    "box_corners", "camera_box_corners", "project_to_image", "boxes_to_2d", "points_in_boxes",
     "count_points_in_boxes", "radar_to_lidar_transform", "flip_boxes_y",
 ]
 
@@ -138,20 +138,49 @@ def project_to_image(points_cam, P2):
     return hom[:, :2] / safe[:, None], depth
 
 
+def camera_box_corners(loc_cam, dims_hwl, rot) -> np.ndarray:
+    """8 corners of KITTI camera-frame boxes -> (N, 8, 3) in the camera frame.
+
+    loc_cam (N, 3) bottom centre, dims_hwl (N, 3), rot (N,).  The box stands upright along
+    camera -y and turns by ``rot`` about camera +y (KITTI construction: local x along the
+    length, local z across it).  Same corner order as :func:`box_corners` (bottom 0-3, top
+    4-7).  This is the box the VoD label files' 2D boxes are the projection of.
+    """
+    loc = np.asarray(loc_cam, dtype=np.float64).reshape(-1, 3)
+    dims = np.asarray(dims_hwl, dtype=np.float64).reshape(-1, 3)
+    rot = np.asarray(rot, dtype=np.float64).reshape(-1)
+    h, w, l = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
+    sx = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=np.float64) / 2.0
+    sz = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=np.float64) / 2.0
+    sy = np.array([0, 0, 0, 0, -1, -1, -1, -1], dtype=np.float64)
+    x, z, y = l * sx, w * sz, h * sy  # (N, 8) local
+    c, s = np.cos(rot)[:, None], np.sin(rot)[:, None]
+    xr = c * x + s * z + loc[:, 0:1]
+    zr = -s * x + c * z + loc[:, 2:3]
+    return np.stack([xr, y + loc[:, 1:2], zr], axis=-1)
+
+
 def boxes_to_2d(boxes, Tr_velo_to_cam, P2, image_size):
     """2D image boxes of LiDAR boxes (N, 7), clipped to the image.
 
-    image_size is (width, height).  Boxes are the min/max of the projected corners that lie
-    in front of the camera (depth > 0.1 m); a box with fewer than one such corner, or whose
-    clipped box is empty, is marked invalid.  Returns (N, 4) ``x1 y1 x2 y2`` and (N,) valid.
+    image_size is (width, height).  The LiDAR box goes back to its camera label (bottom
+    centre, h w l, rot) and the corners of that box built upright in the *camera* frame
+    (:func:`camera_box_corners`) are projected: the VoD label files' 2D boxes are made this
+    way (0.0 px difference on the real example frames), whereas projecting the box upright in
+    the LiDAR frame is off by up to ~30 px at 10 m because the camera is pitched ~7 deg
+    against the LiDAR.  The 2D box is the min/max of the projected corners in front of the
+    camera (depth > 0.1 m), clipped to [0, W-1] x [0, H-1] (VoD's truncated boxes end at
+    W-1 / H-1 too); a box with no such corner, or whose clipped box is empty, is invalid.
+    Returns (N, 4) ``x1 y1 x2 y2`` and (N,) valid.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     n = len(boxes)
     if n == 0:
         return np.zeros((0, 4)), np.zeros(0, dtype=bool)
     W, H = image_size
-    corners = box_corners(boxes).reshape(-1, 3)  # (N*8, 3)
-    uv, depth = project_to_image(transform_points(corners, Tr_velo_to_cam), P2)
+    loc, dims, rot = lidar_boxes_to_camera_labels(boxes, Tr_velo_to_cam)
+    corners = camera_box_corners(loc, dims, rot).reshape(-1, 3)  # (N*8, 3) camera frame
+    uv, depth = project_to_image(corners, P2)
     uv = uv.reshape(n, 8, 2)
     front = (depth > 0.1).reshape(n, 8)
     big = 1e12
