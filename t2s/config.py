@@ -35,13 +35,15 @@ class ConfigError(ValueError):
 
 @dataclass
 class DataConfig:
-    """Where frames come from and how a training sample is made from one."""
+    """Where frames come from and how a training sample is made from one.
+
+    The sensor set and the point range are the model's (``model.sensors``,
+    ``model.point_range``): one source of truth for what is loaded and what is built.
+    """
 
     root: str = "data/synth"            # VoD-layout root (relative paths resolve from the cwd)
     train_split: str = "train"
     val_split: str = "val"
-    sensors: str = "C+L+R5"             # t2s.sensors string; the radar scan count picks the folder
-    point_range: tuple = PAPER_POINT_RANGE   # [x_min y_min z_min x_max y_max z_max] LiDAR frame
     image_scale: float = 1.0            # resize factor applied to every image (folded into lidar2img)
     range_filter: bool = True           # drop points / boxes outside point_range (paper: on)
     flip_prob: float = 0.5              # random mirror about the LiDAR x axis in training
@@ -72,6 +74,7 @@ class TrainConfig:
     ckpt_every: int = 0                 # 0 = only at the end; else every N steps
     eval_max_frames: int = 0            # 0 = whole val split in periodic evaluations
     device: str = "auto"                # auto | cpu | cuda
+    loss: dict = field(default_factory=dict)   # keyword options of GroundingCriterion
 
 
 @dataclass
@@ -80,7 +83,8 @@ class EvalConfig:
 
     split: str = "val"
     score_threshold: float = 0.1        # paper: 0.1
-    nms_iou: float = 0.2                # circle-NMS radius / IoU parameter (paper: 0.2)
+    nms: str = "bev_iou"                # bev_iou | circle | none (t2s.models.postprocess)
+    nms_threshold: float = 0.2          # paper: 0.2
     max_boxes: int = 300                # paper: 300
     batch_size: int = 2
     drops: tuple = ()                   # extra modality-dropout runs (names of MODALITIES)
@@ -112,7 +116,7 @@ class Config:
     def from_dict(cls, d: dict, source: str = "<dict>") -> "Config":
         cfg = cls()
         update_config(cfg, d, source=source)
-        return cfg
+        return cfg.validate(source)
 
     def override(self, items) -> "Config":
         """Apply ``key=value`` strings (dotted keys) in place; returns self."""
@@ -126,6 +130,28 @@ class Config:
             except yaml.YAMLError as e:
                 raise ConfigError(f"override {item!r}: value is not valid YAML ({e})") from None
             set_value(self, key.strip(), value, source="command line")
+        return self
+
+    def validate(self, source: str = "config") -> "Config":
+        """Check cross-field rules; model errors are re-raised as ConfigError."""
+        try:
+            self.model.validate()
+        except ValueError as e:
+            raise ConfigError(f"{source}: {e}") from None
+        if self.train.batch_size < 1 or self.eval.batch_size < 1:
+            raise ConfigError(f"{source}: batch sizes must be >= 1")
+        if not 0.0 <= self.data.flip_prob <= 1.0:
+            raise ConfigError(f"{source}: data.flip_prob must be in [0, 1], got "
+                              f"{self.data.flip_prob}")
+        if self.data.repeat < 1:
+            raise ConfigError(f"{source}: data.repeat must be >= 1, got {self.data.repeat}")
+        if self.train.scheduler not in ("cosine", "step", "constant"):
+            raise ConfigError(f"{source}: train.scheduler must be cosine, step or constant, "
+                              f"got {self.train.scheduler!r}")
+        from .sensors import MODALITIES
+        bad = [d for d in self.eval.drops if d not in MODALITIES]
+        if bad:
+            raise ConfigError(f"{source}: eval.drops {bad} are not among {list(MODALITIES)}")
         return self
 
     def save(self, path) -> None:
@@ -300,7 +326,7 @@ def load_config(name_or_path, overrides=()) -> Config:
     for src, d in _read_yaml(path):
         update_config(cfg, d, source=str(src))
     cfg.override(overrides)
-    return cfg
+    return cfg.validate(str(path) + (" + overrides" if overrides else ""))
 
 
 def config_from_dict(d: dict, source: str = "<checkpoint>") -> Config:

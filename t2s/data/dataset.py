@@ -102,7 +102,7 @@ def resize_image(image: torch.Tensor, scale: float):
 
 def _normalise(image_uint8: np.ndarray) -> torch.Tensor:
     """(H, W, 3) uint8 RGB -> (3, H, W) float32 ImageNet-normalised."""
-    t = torch.from_numpy(np.ascontiguousarray(image_uint8)).permute(2, 0, 1).float() / 255.0
+    t = torch.from_numpy(np.array(image_uint8, dtype=np.uint8, copy=True)).permute(2, 0, 1).float() / 255.0
     mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
     return (t - mean) / std
@@ -124,7 +124,8 @@ class GroundingDataset(Dataset):
         from .vod import VoDRoot
 
         self.modalities, scans = parse_sensors(sensors)
-        self.root = vod_root if vod_root is not None else VoDRoot(root, radar=f"R{scans}")
+        radar = f"R{scans}" if "radar" in self.modalities else None
+        self.root = vod_root if vod_root is not None else VoDRoot(root, radar=radar)
         if split not in self.root.splits:
             raise DataError(f"{root}: split {split!r} not found (splits: "
                             f"{', '.join(sorted(self.root.splits))})")
@@ -151,7 +152,7 @@ class GroundingDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, int(index)])
 
     def __getitem__(self, index: int) -> dict:
-        frame = self.root.frame(self.ids[index % len(self.ids)])
+        frame = self.root.frame(self.ids[index % len(self.ids)], split=self.split)
         rng = self.rng(index)
         flip = self.flip_prob > 0 and rng.random() < self.flip_prob
         return make_sample(frame, self.modalities, self.point_range, self.image_scale, flip,
@@ -281,10 +282,12 @@ def collate(samples: list) -> dict:
     }
 
 
-def build_dataset(data_cfg, split: str, train: bool, seed: int = 0):
-    """GroundingDataset (wrapped in RepeatDataset for training) from a ``DataConfig``."""
-    ds = GroundingDataset(data_cfg.root, split, sensors=data_cfg.sensors,
-                          point_range=data_cfg.point_range, image_scale=data_cfg.image_scale,
+def build_dataset(cfg, split: str, train: bool, seed: int = 0):
+    """GroundingDataset (wrapped in RepeatDataset for training) from a top-level ``Config``
+    (its ``data`` section, and the model's sensor set and point range)."""
+    data_cfg = cfg.data
+    ds = GroundingDataset(data_cfg.root, split, sensors=cfg.model.sensors,
+                          point_range=cfg.model.point_range, image_scale=data_cfg.image_scale,
                           train=train, flip_prob=data_cfg.flip_prob,
                           range_filter=data_cfg.range_filter,
                           max_lidar_points=data_cfg.max_lidar_points, seed=seed)

@@ -1,0 +1,39 @@
+# Sized for 2 CPU cores: the same code path as `paper`, scaled for optimisation steps per
+# minute (REFERENCE.md §9): ResNet-18 at a quarter of the width on a quarter-scale image,
+# coarse BEV (0.32 m LiDAR / 0.4 m radar pillars), 30 queries, 3 layers, 64 dims, the small
+# trainable text encoder, and reference points from a text-conditioned BEV heatmap.
+base: paper
+data:
+  image_scale: 0.25
+  repeat: 1
+  num_workers: 0
+model:
+  dim: 64
+  num_heads: 4
+  num_layers: 3
+  num_queries: 30
+  ffn_dim: 128
+  dropout: 0.0
+  text_encoder: small
+  camera_depth: 18
+  camera_base_channels: 16
+  camera_levels: 3
+  lidar_pillar: [0.32, 0.32]
+  lidar_bev_channels: [32, 64, 64]
+  lidar_bev_blocks: [1, 2, 2]
+  lidar_levels: 3
+  radar_pillar: [0.4, 0.4]
+  radar_levels: 1
+  query_init: heatmap
+  heatmap_size: [32, 32]
+train:
+  epochs: 1000
+  batch_size: 4
+  lr: 5.0e-4
+  scheduler: constant
+  warmup_steps: 50
+  time_budget_s: 1800
+  num_threads: 2
+  log_every: 10
+  eval_every: 200
+  ckpt_every: 200
