@@ -211,12 +211,17 @@ def coerce(value, typ, key: str, where: str):
     if typ is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads "3e-4" (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
         raise bad
     if typ is str:
         if isinstance(value, str):
             return value
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return str(value)   # e.g. sensors=L is fine, but a numeric id like split=1 too
+            return str(value)   # a numeric split name or root, e.g. split=1
         raise bad
     if typ in (tuple, list) or origin in (tuple, list):
         if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
