@@ -47,12 +47,17 @@ def to_homogeneous(T) -> np.ndarray:
 
 
 def invert_transform(T) -> np.ndarray:
-    """Inverse of a 4x4 rigid transform (rotation transposed), as a 4x4 matrix."""
+    """Inverse of a 3x4/4x4 transform, as a 4x4 matrix.
+
+    The exact matrix inverse, not the rigid shortcut ``R.T``: real VoD calibrations are
+    printed with 7 digits and are not exactly orthonormal, so ``R.T`` would make the
+    camera -> LiDAR -> camera round trip drift by ~6e-6 m on the example frames.
+    """
     T = to_homogeneous(T)
     R, t = T[:3, :3], T[:3, 3]
     out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
+    out[:3, :3] = np.linalg.inv(R)
+    out[:3, 3] = -out[:3, :3] @ t
     return out
 
 

@@ -152,3 +152,14 @@ def test_flip_boxes_y_mirrors_boxes_and_membership():
 def test_to_homogeneous_rejects_bad_shape():
     with pytest.raises(ValueError, match="3x4 or 4x4"):
         g.to_homogeneous(np.eye(3))
+
+
+def test_invert_transform_is_exact_for_non_orthonormal_calibs():
+    # a calib rotation rounded to 4 digits is not orthonormal: R.T is not its inverse
+    rng = np.random.default_rng(3)
+    T = np.round(random_rigid(rng), 4)
+    T[:, 3] = [0.151, -0.461, -0.915]
+    inv = g.invert_transform(T)
+    np.testing.assert_allclose(inv @ g.to_homogeneous(T), np.eye(4), atol=1e-12)
+    pts = rng.uniform(-30, 30, size=(100, 3))
+    np.testing.assert_allclose(g.transform_points(g.transform_points(pts, T), inv), pts, atol=1e-10)
