@@ -107,7 +107,7 @@ def format_table2(table: dict, reference: dict | None = None, title="mean points
     lines = []
     for row, e in table.items():
         ref = reference.get(row, {}) if reference else {}
-        if e["n"] == 0 and row not in ref:
+        if e["n"] == 0 and not ref:
             continue
         lines.append([row, str(e["n"]), *[cell(e.get(c), ref.get(c)) for c in SENSOR_COLUMNS]])
     widths = [max(len(x) for x in col) for col in zip(head, *lines)]

@@ -189,7 +189,8 @@ class VoDRoot:
                 raise DataError(f"{velo}: no .bin scans found (and no ImageSets/ folder)")
             return {"all": ids}
         splits = {}
-        for path in sorted(sets_dir.glob("*.txt")):
+        order = {"train": 0, "val": 1, "test": 2}
+        for path in sorted(sets_dir.glob("*.txt"), key=lambda p: (order.get(p.stem, 3), p.stem)):
             ids = []
             for i, line in enumerate(path.read_text().splitlines(), start=1):
                 s = line.strip()
