@@ -106,6 +106,11 @@ class Frame:
     def num_referred(self) -> int:
         return len(self.boxes)
 
+    def __repr__(self) -> str:
+        return (f"Frame({self.frame_id!r}, split={self.split!r}, lidar={len(self.lidar)} pts, "
+                f"radar {self.radar_choice}={len(self.radar)} pts, image_size={self.image_size}, "
+                f"referred={list(map(str, self.classes))}, prompt={self.prompt!r})")
+
 
 def _read_image_size(path: Path) -> tuple[int, int]:
     from PIL import Image
