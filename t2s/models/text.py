@@ -135,7 +135,10 @@ class MiniLMTextEncoder(TextEncoder):
         hf_logging.disable_progress_bar()
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
-            self.model = AutoModel.from_pretrained(str(path), local_files_only=True)
+            try:  # BERT-style models: the pooler head is unused (mean pooling instead)
+                self.model = AutoModel.from_pretrained(str(path), local_files_only=True, add_pooling_layer=False)
+            except TypeError:
+                self.model = AutoModel.from_pretrained(str(path), local_files_only=True)
         except OSError as exc:
             raise OSError(f"text encoder 'minilm': cannot load the model from {path}: {exc}") from exc
         finally:
