@@ -73,8 +73,11 @@ class TrainConfig:
     eval_every: int = 0                 # 0 = only at the end; else every N steps
     ckpt_every: int = 0                 # 0 = only at the end; else every N steps
     eval_max_frames: int = 0            # 0 = whole val split in periodic evaluations
+    eval_at_end: bool = True            # evaluate on data.val_split after the last step
     device: str = "auto"                # auto | cpu | cuda
     loss: dict = field(default_factory=dict)   # keyword options of GroundingCriterion
+    norm_eval: bool = False             # keep BatchNorm layers in eval mode while training
+    heatmap_weight: float = 1.0         # weight of the heatmap query-init loss (query_init=heatmap)
 
 
 @dataclass
