@@ -1,0 +1,200 @@
+"""``ModelConfig``: every knob of TSFormer and its ablations, as plain typed fields.
+
+Ablations are strings and flags here, never copies of the model:
+
+* ``sampler``: ``lrps`` | ``lrps:no_modulation`` | ``lrps:shared_projection`` |
+  ``lrps:fixed_temperature`` | ``lrps:modulation_after_softmax`` (flags combine with ``,``) |
+  ``mafs`` | ``detr3d``  (t2s.models.samplers)
+* ``fusion``: ``spma`` | ``sum`` | ``concat_mlp`` | ``cross_attention`` | ``gmu`` | ``se``
+  (t2s.models.fusion); SPMA is configured by ``gate`` (sample | uniform | per_query), ``topk``
+  (0 = off, else K), ``topk_mode`` (exclude | literal), ``text_ca``, ``text_ca_residual``;
+  options written in the fusion string (``spma:gate=uniform,topk=off``) override those fields.
+* ``text_encoder``: ``minilm`` | ``clip`` | ``small`` | ``none`` (``none`` is the text-free row).
+* ``layout``: ``per_layer`` | ``once`` (t2s.models.decoder).
+* ``query_init``: ``learned`` (paper: learned queries + the global text embedding) |
+  ``heatmap`` (reference points at the top-k peaks of a text-conditioned BEV heatmap).
+* ``class_rule``: ``head`` (auxiliary class head) | ``prompt`` (the class named by the prompt,
+  applied by post-processing).
+
+Presets: :func:`model_preset` ``"paper"`` (the paper's implementation details) and ``"lite"``
+(sized for steps per minute on 2 CPU cores).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..sensors import parse_sensors
+
+PAPER_POINT_RANGE = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
+TEXT_ENCODERS = ("minilm", "clip", "small", "none")
+GATES = ("sample", "uniform", "per_query")
+TOPK_MODES = ("exclude", "literal")
+LAYOUTS = ("per_layer", "once")
+QUERY_INITS = ("learned", "heatmap")
+CLASS_RULES = ("head", "prompt")
+
+
+@dataclass
+class ModelConfig:
+    """TSFormer configuration (defaults = the paper's implementation details)."""
+
+    sensors: str = "C+L+R5"             # t2s.sensors string: the modalities the model is built for
+    dim: int = 256                      # embedding dimension C
+    num_heads: int = 8
+    num_layers: int = 6                 # decoder layers L_d
+    num_queries: int = 900
+    ffn_dim: int = 1024
+    dropout: float = 0.1
+    num_points: int = 4                 # deformable sampling points P per head and level
+    sampler: str = "lrps"
+    fusion: str = "spma"
+    gate: str = "sample"                # SPMA gate: sample | uniform | per_query
+    topk: int = 2                       # SPMA Top-K (paper best: 2); 0 = off
+    topk_mode: str = "exclude"          # exclude (masked logits -inf) | literal (z * m)
+    text_ca: bool = True                # SPMA text cross-attention (Eq. 13-15)
+    text_ca_residual: bool = True       # F_c = F_s + MHA(...) (False: the letter of Eq. 15)
+    text_hidden: int = 128              # hidden width of LRPS's phi_m
+    layout: str = "per_layer"           # per_layer | once
+    text_encoder: str = "clip"          # minilm | clip | small | none
+    text_options: dict = field(default_factory=dict)   # keyword options of build_text_encoder
+    camera_depth: int = 101             # ResNet depth (18/34/50/101)
+    camera_levels: int = 4              # FPN levels sampled by the camera branch
+    camera_base_channels: int = 64      # ResNet width (64 = standard, torchvision-compatible)
+    camera_pretrained: str = ""         # local torchvision-layout ResNet checkpoint ("" = none)
+    point_range: tuple = PAPER_POINT_RANGE
+    lidar_pillar: tuple = (0.16, 0.16)  # LiDAR pillar size (m): 320 x 320 BEV on the paper range
+    lidar_bev_channels: tuple = (64, 128, 256)
+    lidar_bev_blocks: tuple = (3, 5, 5)
+    lidar_levels: int = 4
+    lidar_max_points_per_pillar: int = 0   # 0 = no cap
+    radar_pillar: tuple = (0.2, 0.2)    # radar pillar size (m), paper 0.2
+    radar_levels: int = 1
+    query_init: str = "learned"         # learned | heatmap
+    heatmap_size: tuple = (64, 64)      # (ny, nx) grid of the query heatmap
+    heatmap_sigma: float = 1.0          # Gaussian radius (cells) of the heatmap targets
+    class_rule: str = "head"            # head | prompt
+    num_classes: int = 13               # len(t2s.data.kitti.VOD_CLASSES)
+
+    # -- round trip ----------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, dict) else v)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(d) - names)
+        if bad:
+            raise ValueError(f"unknown model config key(s) {bad}; valid keys: {sorted(names)}")
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name in d:
+                v = d[f.name]
+                kw[f.name] = tuple(v) if isinstance(v, list) else v
+        cfg = cls(**kw)
+        cfg.validate()
+        return cfg
+
+    # -- derived -------------------------------------------------------------------------------
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        return parse_sensors(self.sensors)[0]
+
+    @property
+    def radar_scans(self) -> int:
+        return parse_sensors(self.sensors)[1]
+
+    def levels(self) -> dict:
+        return {"camera": self.camera_levels, "lidar": self.lidar_levels,
+                "radar": self.radar_levels}
+
+    def fusion_defaults(self) -> dict:
+        return {"gate": self.gate, "topk": self.topk, "topk_mode": self.topk_mode,
+                "text_ca": self.text_ca, "ca_residual": self.text_ca_residual}
+
+    # -- validation ----------------------------------------------------------------------------
+    def validate(self) -> "ModelConfig":
+        """Raise ValueError naming the field and the valid choices; returns self."""
+        from .fusion import check_fusion_spec
+        from .samplers import check_sampler_spec
+
+        def choice(name, options):
+            v = getattr(self, name)
+            if v not in options:
+                raise ValueError(f"model.{name} = {v!r} is not one of {list(options)}")
+
+        try:
+            mods = self.modalities
+        except ValueError as e:
+            raise ValueError(f"model.sensors: {e}") from None
+        for name in ("dim", "num_heads", "num_layers", "num_queries", "ffn_dim", "num_points",
+                     "text_hidden", "camera_levels", "lidar_levels", "radar_levels", "num_classes"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"model.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.dim % self.num_heads or self.dim % 2:
+            raise ValueError(f"model.dim ({self.dim}) must be even and divisible by "
+                             f"model.num_heads ({self.num_heads})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"model.dropout must be in [0, 1), got {self.dropout}")
+        try:
+            check_sampler_spec(self.sampler)
+        except ValueError as e:
+            raise ValueError(f"model.sampler: {e}") from None
+        choice("gate", GATES)
+        choice("topk_mode", TOPK_MODES)
+        if self.topk < 0:
+            raise ValueError(f"model.topk must be 0 (off) or a positive K, got {self.topk}")
+        try:
+            check_fusion_spec(self.fusion, **self.fusion_defaults())
+        except ValueError as e:
+            raise ValueError(f"model.fusion: {e}") from None
+        choice("layout", LAYOUTS)
+        choice("text_encoder", TEXT_ENCODERS)
+        choice("query_init", QUERY_INITS)
+        choice("class_rule", CLASS_RULES)
+        if self.camera_depth not in (18, 34, 50, 101, 152):
+            raise ValueError(f"model.camera_depth must be one of 18/34/50/101/152, "
+                             f"got {self.camera_depth}")
+        pr = tuple(float(v) for v in self.point_range)
+        if len(pr) != 6 or not all(pr[i + 3] > pr[i] for i in range(3)):
+            raise ValueError(f"model.point_range must be [x_min y_min z_min x_max y_max z_max] "
+                             f"with max > min, got {self.point_range}")
+        for name in ("lidar_pillar", "radar_pillar"):
+            v = getattr(self, name)
+            if len(v) != 2 or min(v) <= 0:
+                raise ValueError(f"model.{name} must be two positive sizes (m), got {v}")
+        if len(self.lidar_bev_channels) != len(self.lidar_bev_blocks):
+            raise ValueError("model.lidar_bev_channels and model.lidar_bev_blocks need one length")
+        if self.lidar_levels < len(self.lidar_bev_channels):
+            raise ValueError(f"model.lidar_levels ({self.lidar_levels}) must be >= the number of "
+                             f"LiDAR BEV stages ({len(self.lidar_bev_channels)})")
+        if self.query_init == "heatmap":
+            if not {"lidar", "radar"} & set(mods):
+                raise ValueError("model.query_init = 'heatmap' needs a BEV modality (lidar or "
+                                 f"radar) in model.sensors, got {self.sensors!r}")
+            if len(self.heatmap_size) != 2 or min(self.heatmap_size) < 1 or \
+                    self.heatmap_size[0] * self.heatmap_size[1] < self.num_queries:
+                raise ValueError(f"model.heatmap_size {self.heatmap_size} must hold at least "
+                                 f"num_queries ({self.num_queries}) cells")
+        return self
+
+
+def model_preset(name: str, **overrides) -> ModelConfig:
+    """``"paper"``: the paper's settings; ``"lite"``: a CPU-sized model on the same code path."""
+    if name == "paper":
+        cfg = ModelConfig()
+    elif name == "lite":
+        cfg = ModelConfig(dim=64, num_heads=4, num_layers=3, num_queries=30, ffn_dim=128,
+                          dropout=0.0, text_encoder="small", camera_depth=18,
+                          camera_base_channels=16, camera_levels=3, lidar_pillar=(0.32, 0.32),
+                          lidar_bev_channels=(32, 64, 64), lidar_bev_blocks=(1, 2, 2),
+                          lidar_levels=3, radar_pillar=(0.4, 0.4), radar_levels=1,
+                          query_init="heatmap", heatmap_size=(32, 32))
+    else:
+        raise ValueError(f"unknown model preset {name!r}; choose 'paper' or 'lite'")
+    cfg = dataclasses.replace(cfg, **overrides)
+    return cfg.validate()

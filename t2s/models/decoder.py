@@ -1,0 +1,124 @@
+"""DETR-style grounding decoder with reference-point refinement.
+
+Layer (post-norm, FUTR3D/DETR3D order)::
+
+    q = LN(q + Drop(SelfAttn(q + pos, q + pos, q)))
+    O = sampler(q + pos, ref, ctx)                    LRPS / MAFS / DETR3D, {m: (B, Nq, C)}
+    q = LN(q + Drop(fusion(O, text, q)))              SPMA / sum / ...
+    q = LN(q + Drop(FFN(q)))
+
+``pos = MLP(sine(ref))`` is the positional encoding of the current reference point.  After
+every layer the heads predict a box relative to the reference point; the new reference point
+is the predicted centre, detached (``ref = sigmoid(inverse_sigmoid(ref) + d).detach()``).
+
+Layout (``ModelConfig.layout``):
+
+* ``per_layer`` (default): sampler and fusion inside every layer, as above.  The paper says
+  TSFormer is built upon FUTR3D, whose modality sampler and fusion are the cross-attention of
+  every decoder layer, and its ablations swap the sampler and the fusion "with all other
+  settings fixed" -- which only keeps the decoder a FUTR3D decoder in this reading.  It is
+  also the only reading in which reference refinement can use sensor evidence again.
+* ``once``: the Method text read literally (H^0 = F_SPMA, then "a shared transformer
+  decoder"): the configured sampler + fusion run once on the initial queries
+  (``q = LN(q + F_SPMA)``), followed by plain layers whose cross-attention is text-free
+  deformable sampling (``lrps:no_modulation``) with ``sum`` fusion.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .fusion import FFN
+from .heads import GroundingHeads, decode_relative
+
+
+def sine_embed(ref: torch.Tensor, num_feats: int = 128, temperature: float = 10000.0):
+    """(B, Nq, 3) in [0, 1] -> (B, Nq, 3 * num_feats) sine/cosine features of each coordinate."""
+    dim_t = torch.arange(num_feats, dtype=ref.dtype, device=ref.device)
+    dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / num_feats)
+    pos = ref.unsqueeze(-1) * (2 * math.pi) / dim_t                     # (B, Nq, 3, F)
+    pos = torch.stack([pos[..., 0::2].sin(), pos[..., 1::2].cos()], -1).flatten(-2)
+    return pos.flatten(-2)
+
+
+class CrossStage(nn.Module):
+    """Sampler + fusion sub-layer: ``q = LN(q + Drop(fusion(sampler(q + pos, ref), text, q)))``."""
+
+    def __init__(self, dim, dropout, sampler, fusion):
+        super().__init__()
+        self.sampler, self.fusion = sampler, fusion
+        self.norm, self.drop = nn.LayerNorm(dim), nn.Dropout(dropout)
+
+    def forward(self, query, pos, ref, ctx, text):
+        outs, sinfo = self.sampler(query + pos, ref, ctx)               # {m: (B, Nq, C)}
+        fused, finfo = self.fusion(outs, text, query)                    # (B, Nq, C)
+        return self.norm(query + self.drop(fused)), sinfo, finfo
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, dim, heads, ffn, dropout, sampler, fusion):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.cross = CrossStage(dim, dropout, sampler, fusion)
+        self.ffn = FFN(dim, ffn, dropout)
+        self.norm1, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.drop1, self.drop3 = nn.Dropout(dropout), nn.Dropout(dropout)
+
+    def forward(self, query, pos, ref, ctx, text):
+        qk = query + pos
+        sa = self.self_attn(qk, qk, query, need_weights=False)[0]
+        query = self.norm1(query + self.drop1(sa))
+        query, sinfo, finfo = self.cross(query, pos, ref, ctx, text)
+        query = self.norm3(query + self.drop3(self.ffn(query)))
+        return query, sinfo, finfo
+
+
+class GroundingDecoder(nn.Module):
+    """Stack of :class:`DecoderLayer` plus per-layer heads and reference refinement.
+
+    ``forward(query (B, Nq, C), ref (B, Nq, 3), ctx, text)`` -> dict with ``logits``
+    (Ld, B, Nq), ``boxes`` (Ld, B, Nq, 8), ``class_logits`` (Ld, B, Nq, Ncls), ``ref_points``
+    (Ld, B, Nq, 3: the reference points each layer sampled around), ``sampling`` and
+    ``gates`` (of the last layer that has them).
+    """
+
+    def __init__(self, layers: list, heads: GroundingHeads, dim: int, pc_range,
+                 pre: CrossStage | None = None):
+        super().__init__()
+        self.layers = nn.ModuleList(layers)
+        self.pre = pre                       # layout "once": the LRPS + SPMA stage
+        self.heads = heads
+        self.pos_mlp = nn.Sequential(nn.Linear(3 * (dim // 2), dim), nn.ReLU(inplace=True),
+                                     nn.Linear(dim, dim))
+        self.half = dim // 2
+        self.register_buffer("pc_range", torch.as_tensor(pc_range, dtype=torch.float32),
+                             persistent=False)
+
+    def position(self, ref):
+        return self.pos_mlp(sine_embed(ref, self.half))
+
+    def forward(self, query, ref, ctx, text):
+        logits, boxes, classes, refs = [], [], [], []
+        sampling, gates, gates_q = None, None, None
+        if self.pre is not None:
+            query, sampling, finfo = self.pre(query, self.position(ref), ref, ctx, text)
+            gates, gates_q = finfo.get("gates"), finfo.get("gates_per_query")
+        for i, layer in enumerate(self.layers):
+            query, sinfo, finfo = layer(query, self.position(ref), ref, ctx, text)
+            if self.pre is None:
+                sampling = sinfo
+                if finfo.get("gates") is not None:
+                    gates, gates_q = finfo["gates"], finfo.get("gates_per_query")
+            logit, raw, cls = self.heads(i, query)
+            box, centre = decode_relative(raw, ref, self.pc_range)
+            logits.append(logit)
+            boxes.append(box)
+            classes.append(cls)
+            refs.append(ref)
+            ref = centre.detach()
+        return {"logits": torch.stack(logits), "boxes": torch.stack(boxes),
+                "class_logits": torch.stack(classes), "ref_points": torch.stack(refs),
+                "sampling": sampling, "gates": gates, "gates_per_query": gates_q,
+                "query": query}
