@@ -29,13 +29,13 @@ from typing import Sequence
 import numpy as np
 
 from ..data.calib import Calib
-from ..data.kitti import VOD_CLASSES, Labels, format_labels, parse_label_lines, read_labels
+from ..data.kitti import VOD_CLASSES, Labels, format_labels, parse_label_lines
 from ..errors import DataError, DataWarning
 from ..geometry import alpha_from_rot, boxes_to_2d, lidar_boxes_to_camera_labels
 from ..io import atomic_write_text
 
 __all__ = ["predictions_to_labels", "format_predictions", "write_predictions",
-           "write_labels_file", "read_predictions", "list_frames", "load_folders"]
+           "write_labels_file", "read_predictions", "read_ground_truth", "list_frames", "load_folders"]
 
 _TXT = re.compile(r"^(\d+)\.txt$")
 
@@ -105,18 +105,50 @@ def write_labels_file(folder, frame_id, labels: Labels, with_score: bool = False
     return path
 
 
+def _parse_fast(lines, path, need_score: bool) -> Labels:
+    """Bulk parse of label lines (numbers converted by numpy in one call).
+
+    Any irregularity (field count, a non-number, a non-finite value) falls back to
+    :func:`t2s.data.kitti.parse_label_lines`, whose error names the file, line and field.
+    """
+    rows = [ln.split() for ln in lines]
+    rows = [r for r in rows if r]
+    if need_score:
+        for i, line in enumerate(lines, start=1):
+            if len(line.split()) == 15:
+                raise DataError(f"{path}:{i}: prediction line has 15 fields: the 16th (score) "
+                                f"is needed to rank detections")
+    if not rows:
+        return Labels()
+    n = {len(r) for r in rows}
+    if len(n) != 1 or n.pop() not in (15, 16):
+        return parse_label_lines(lines, path)
+    try:
+        v = np.array([r[1:] for r in rows], dtype=np.float64)  # (N, 14 or 15)
+    except ValueError:
+        return parse_label_lines(lines, path)
+    if not np.isfinite(v).all():
+        return parse_label_lines(lines, path)
+    score = v[:, 14] if v.shape[1] == 15 else np.ones(len(v))
+    return Labels(name=np.array([r[0] for r in rows], dtype=object), truncated=v[:, 0],
+                  occluded=v[:, 1].astype(np.int64), alpha=v[:, 2], bbox=v[:, 3:7],
+                  dims_hwl=v[:, 7:10], loc=v[:, 10:13], rot=v[:, 13], score=score)
+
+
 def read_predictions(path) -> Labels:
     """Read a prediction file; every line must carry its score (16 fields)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: prediction file is missing")
-    lines = path.read_text().splitlines()
-    for i, line in enumerate(lines, start=1):
-        n = len(line.split())
-        if n == 15:
-            raise DataError(f"{path}:{i}: prediction line has 15 fields: the 16th (score) is "
-                            f"needed to rank detections")
-    return parse_label_lines(lines, path)
+    return _parse_fast(path.read_text().splitlines(), path, need_score=True)
+
+
+def read_ground_truth(path) -> Labels:
+    """Read a ground-truth label file (15 or 16 fields); same result as ``read_labels``."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: label file is missing")
+    return _parse_fast(path.read_text().splitlines(), path, need_score=False)
 
 
 def list_frames(folder) -> list[str]:
@@ -161,6 +193,6 @@ def load_folders(gt_dir, pred_dir, frames: Sequence | None = None, missing: str 
                       f"{what}", DataWarning, stacklevel=2)
         if missing == "skip":
             ids = [i for i in ids if i in pred_ids]
-    gts = [read_labels(gt_dir / f"{i}.txt") for i in ids]
+    gts = [read_ground_truth(gt_dir / f"{i}.txt") for i in ids]
     preds = [read_predictions(pred_dir / f"{i}.txt") if i in pred_ids else Labels() for i in ids]
     return ids, gts, preds, missing_ids
