@@ -195,6 +195,10 @@ def test_radar_encoder_defaults_and_small_inputs():
     assert torch.isfinite(out[0]).all()
     empty = enc([torch.zeros(0, 7), torch.zeros(0, 7)])
     assert empty[0].shape == (2, 64, 256, 256) and torch.isfinite(empty[0]).all()
+    cheap = RadarEncoder(pillar_size=(0.8, 0.8), out_channels=16, proj_kernel=1)
+    assert cheap.proj[0].kernel_size == (1, 1) and cheap(one)[0].shape == (1, 16, 64, 64)
+    with pytest.raises(ValueError, match="proj_kernel"):
+        RadarEncoder(out_channels=16, proj_kernel=2)
 
 
 def test_grid_size_checks():

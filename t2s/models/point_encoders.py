@@ -56,7 +56,8 @@ def grid_size(point_range: Sequence[float], voxel_size: Sequence[float]) -> tupl
 class Voxels:
     """Result of :func:`voxelize` (P occupied cells, N' kept points).
 
-    features: (N', F) the kept points' input features, in input order.
+    features: (N', F) the kept points' input features, grouped by cell (cells in ``coords``
+        order, input order within a cell).
     batch: (N',) long, sample index of each kept point.
     point_voxel: (N',) long, index in 0..P-1 of the cell of each kept point.
     coords: (P, 4) long ``[b, iz, iy, ix]`` of each cell, sorted by (b, iz, iy, ix).
@@ -130,21 +131,21 @@ def voxelize(points: Sequence[torch.Tensor] | torch.Tensor, point_range: Sequenc
     kept = keep.nonzero().squeeze(1)  # (N',) positions in the input
     idx, bk = idx[kept], b[kept]
     key = ((bk * nz + idx[:, 2]) * ny + idx[:, 1]) * nx + idx[:, 0]  # (N',) linear cell id
+    order = torch.sort(key, stable=True).indices  # grouped by cell, input order kept within a cell
+    kept, key = kept[order], key[order]
+    first = torch.ones_like(key, dtype=torch.bool)
+    first[1:] = key[1:] != key[:-1]  # (N',) first point of each cell
     if max_points is not None:
         if max_points < 1:
             raise ValueError(f"max_points must be >= 1, got {max_points}")
-        order = torch.sort(key, stable=True).indices  # points grouped by cell, input order kept
-        skey = key[order]
-        first = torch.ones_like(skey, dtype=torch.bool)
-        first[1:] = skey[1:] != skey[:-1]
-        start = torch.cummax(torch.where(first, torch.arange(len(skey), device=key.device),
-                                         torch.zeros_like(skey)), 0).values
-        rank = torch.empty_like(key)
-        rank[order] = torch.arange(len(skey), device=key.device) - start  # position in its cell
-        within = rank < max_points
+        pos = torch.arange(len(key), device=key.device)
+        start = torch.cummax(torch.where(first, pos, torch.zeros_like(pos)), 0).values
+        within = pos - start < max_points  # rank of the point inside its cell
         keep[kept[~within]] = False
-        kept, key = kept[within], key[within]
-    ukey, inverse, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
+        kept, key, first = kept[within], key[within], first[within]
+    inverse = torch.cumsum(first.long(), 0) - 1  # (N',) cell index 0..P-1
+    ukey = key[first]  # (P,) sorted cell ids
+    counts = torch.bincount(inverse, minlength=len(ukey))
     coords = torch.stack([ukey // (nz * ny * nx), (ukey // (ny * nx)) % nz, (ukey // nx) % ny, ukey % nx], 1)
     return Voxels(features=pts[kept], batch=b[kept], point_voxel=inverse, coords=coords, counts=counts,
                   keep=keep, batch_size=B, grid=(nx, ny, nz), point_range=tuple(float(v) for v in point_range),
@@ -246,13 +247,13 @@ class PillarScatter(nn.Module):
         if coords.numel() and int(coords[:, 1].max()) > 0:
             raise ValueError("PillarScatter takes pillars (one z cell); got voxels with iz > 0")
         flat = (coords[:, 0] * self.ny + coords[:, 2]) * self.nx + coords[:, 3]  # (P,)
-        canvas = feats.new_zeros(batch_size * self.ny * self.nx, feats.shape[1])
-        canvas = canvas.index_copy(0, flat, feats)
-        return canvas.view(batch_size, self.ny, self.nx, -1).permute(0, 3, 1, 2).contiguous()  # (B, C, ny, nx)
+        canvas = feats.new_zeros(feats.shape[1], batch_size * self.ny * self.nx)  # channel-first: cheap copy
+        canvas = canvas.index_copy(1, flat, feats.t())
+        return canvas.view(-1, batch_size, self.ny, self.nx).transpose(0, 1)  # (B, C, ny, nx)
 
 
-def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+def _conv_bn_relu(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False),
                          nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01), nn.ReLU(inplace=True))
 
 
@@ -328,8 +329,9 @@ class LidarEncoder(nn.Module):
 class RadarEncoder(nn.Module):
     """Radar branch (paper / FUTR3D): RadarFeatureNet PFN ([32, 64], max per pillar) on the 7
     radar features ``[x y z RCS v_r v_r_comp time]`` plus pillar offsets -> PointPillarsScatter
-    BEV at ``pillar_size`` (paper 0.2 m) -> optional 3x3 conv + BN + ReLU to ``out_channels``
-    (``None`` keeps the PFN channels) -> ``num_levels`` maps (extra levels by stride-2 convs).
+    BEV at ``pillar_size`` (paper 0.2 m) -> optional ``proj_kernel`` x ``proj_kernel`` conv + BN +
+    ReLU to ``out_channels`` (``None`` keeps the PFN channels; kernel 3 spreads the sparse radar
+    pillars a little, 1 is ~9x cheaper) -> ``num_levels`` maps (extra levels by stride-2 convs).
 
     ``forward(points: list of B tensors (M_b, 7), xyz in the LiDAR frame)`` ->
     list of ``(B, C, ny / 2^l, nx / 2^l)``.
@@ -339,16 +341,18 @@ class RadarEncoder(nn.Module):
                  pillar_size: Sequence[float] = (0.2, 0.2), in_features: int = 7,
                  pfn_channels: Sequence[int] = (32, 64), out_channels: int | None = None,
                  num_levels: int = 1, max_points_per_pillar: int | None = None,
-                 feature_scale: Sequence[float] | None = None):
+                 feature_scale: Sequence[float] | None = None, proj_kernel: int = 3):
         super().__init__()
         self.point_range = tuple(float(v) for v in point_range)
         self.voxel_size = (float(pillar_size[0]), float(pillar_size[1]), self.point_range[5] - self.point_range[2])
         self.nx, self.ny, _ = grid_size(self.point_range, self.voxel_size)
         self.max_points = max_points_per_pillar
+        if proj_kernel not in (1, 3, 5):
+            raise ValueError(f"radar proj_kernel must be 1, 3 or 5, got {proj_kernel}")
         self.pfn = PillarFeatureNet(in_features, pfn_channels, feature_scale=feature_scale)
         self.scatter = PillarScatter(self.nx, self.ny)
         c = self.pfn.out_channels
-        self.proj = None if out_channels is None else _conv_bn_relu(c, out_channels)
+        self.proj = None if out_channels is None else _conv_bn_relu(c, out_channels, kernel=proj_kernel)
         c = c if out_channels is None else out_channels
         if num_levels < 1:
             raise ValueError(f"radar num_levels must be >= 1, got {num_levels}")
