@@ -18,10 +18,11 @@ Method (3D = BEV area x height overlap):
 4. GIoU (the 3D version of the paper's Eq. 19/20 GIoU term) ``= IoU - (C - U) / C`` with ``C``
    the enclosing volume = area of the *smallest enclosing BEV rectangle* of the 8 corners x
    the enclosing height.  The smallest enclosing rectangle has a side on an edge of the
-   convex hull, and every hull edge joins two of the 8 corners, so the minimum over the 28
-   corner-pair directions is exact.  Directions from pairs closer than 1e-4 x the box size
-   are skipped (their direction is noise and would give huge gradients); the result is then
-   still an enclosing rectangle, so ``GIoU <= IoU`` and ``GIoU >= -1`` hold.  Option
+   convex hull; a hull edge is an edge of one box or joins a corner of each box, so the
+   minimum over 18 directions (both yaws and the 16 corner-to-corner directions) is exact.
+   Corner pairs closer than 1e-4 x the box size are skipped (their direction is noise and
+   would give huge gradients); the result is then still an enclosing rectangle, so
+   ``GIoU <= IoU`` and ``GIoU >= -1`` hold.  Option
    ``enclosing="aligned"`` uses the axis-aligned BEV box of the 8 corners instead (cheaper,
    not rotation invariant).
 
@@ -93,9 +94,30 @@ def _inside(pts: torch.Tensor, box: torch.Tensor, tol: float) -> torch.Tensor:
 
 
 def _bev_intersection(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """BEV intersection area of broadcastable ``(..., 7)`` boxes -> ``(...)``."""
+    """BEV intersection area of broadcastable ``(..., 7)`` boxes -> ``(...)``.
+
+    Only pairs whose circumscribed circles meet are clipped (the others are exactly 0); the
+    result is scattered back, which keeps the gradient of the clipped pairs.
+    """
     shape = torch.broadcast_shapes(a.shape, b.shape)
-    a, b = a.expand(shape), b.expand(shape)
+    a, b = a.expand(shape).reshape(-1, 7), b.expand(shape).reshape(-1, 7)
+    with torch.no_grad():
+        ra2 = (a[:, 3] ** 2 + a[:, 4] ** 2) / 4
+        rb2 = (b[:, 3] ** 2 + b[:, 4] ** 2) / 4
+        d2 = ((a[:, :2] - b[:, :2]) ** 2).sum(-1)
+        # (ra + rb)^2 = ra2 + rb2 + 2 sqrt(ra2 rb2); a margin of 1e-6 relative for rounding
+        near = d2 <= (ra2 + rb2 + 2 * (ra2 * rb2).sqrt()) * (1 + 1e-6) + 1e-12
+        idx = near.nonzero(as_tuple=True)[0]
+    out = a.new_zeros(a.shape[0])
+    if idx.numel() == a.shape[0]:
+        out = _clip_area(a, b)
+    elif idx.numel():
+        out = out.index_put((idx,), _clip_area(a[idx], b[idx]))
+    return out.reshape(shape[:-1])
+
+
+def _clip_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """BEV intersection area of aligned ``(P, 7)`` boxes -> ``(P,)`` (no far-pair test)."""
     tol = _tol(a.dtype)
     ca, cb = bev_corners(a), bev_corners(b)  # (..., 4, 2)
 
@@ -187,26 +209,52 @@ def bev_iou(a, b, aligned: bool = False) -> torch.Tensor:
 
 
 def _enclosing_area(a: torch.Tensor, b: torch.Tensor, enclosing: str) -> torch.Tensor:
-    """Area of the enclosing BEV rectangle of two broadcastable boxes -> ``(...)``."""
+    """Area of the enclosing BEV rectangle of two broadcastable boxes -> ``(...)``.
+
+    ``min_rect``: the smallest enclosing rectangle has a side on an edge of the convex hull of
+    the 8 corners.  A hull edge is either an edge of one box (direction yaw_a or yaw_b, up to
+    90 degrees) or joins a corner of one box to a corner of the other (16 pairs); a box's
+    diagonal never is.  So 18 candidate directions give the exact minimum.
+    """
     shape = torch.broadcast_shapes(a.shape, b.shape)
     a, b = a.expand(shape), b.expand(shape)
-    pts = torch.cat([bev_corners(a), bev_corners(b)], dim=-2)   # (..., 8, 2)
+    ca, cb = bev_corners(a), bev_corners(b)                       # (..., 4, 2)
     if enclosing == "aligned":
+        pts = torch.cat([ca, cb], dim=-2)                         # (..., 8, 2)
         ext = pts.amax(-2) - pts.amin(-2)
         return ext[..., 0] * ext[..., 1]
     if enclosing != "min_rect":
         raise ValueError(f"giou3d: enclosing must be 'min_rect' or 'aligned', got {enclosing!r}")
-    i, j = torch.triu_indices(8, 8, offset=1, device=pts.device)  # 28 pairs
-    d = pts[..., j, :] - pts[..., i, :]                           # (..., 28, 2)
-    sq = (d * d).sum(-1)                                          # (..., 28)
+    # unit directions of the box edges, then the 16 corner-to-corner directions (unnormalised)
+    yaws = torch.stack([a[..., 6], b[..., 6]], -1)                # (..., 2)
+    d_box = torch.stack([yaws.cos(), yaws.sin()], -1)             # (..., 2, 2)
+    d = (cb[..., None, :, :] - ca[..., :, None, :]).flatten(-3, -2)  # (..., 16, 2)
+    sq = (d * d).sum(-1)                                          # (..., 16)
     size = torch.maximum(a[..., 3:5].amax(-1), b[..., 3:5].amax(-1))[..., None]  # (..., 1)
-    ok = sq > (1e-4 * size) ** 2
-    dx = torch.where(ok, d[..., 0], torch.ones_like(sq))
-    dy = torch.where(ok, d[..., 1], torch.zeros_like(sq))
-    # projections of the 8 points on (dx, dy) and its normal, both scaled by |d|
-    pu = pts[..., None, :, 0] * dx[..., None] + pts[..., None, :, 1] * dy[..., None]   # (..,28,8)
-    pv = -pts[..., None, :, 0] * dy[..., None] + pts[..., None, :, 1] * dx[..., None]
-    area = (pu.amax(-1) - pu.amin(-1)) * (pv.amax(-1) - pv.amin(-1)) / (dx * dx + dy * dy)
+    ok = sq > (1e-4 * size) ** 2   # coincident corners: direction undefined, skipped
+    dx = torch.cat([d_box[..., 0], torch.where(ok, d[..., 0], torch.ones_like(sq))], -1)
+    dy = torch.cat([d_box[..., 1], torch.where(ok, d[..., 1], torch.zeros_like(sq))], -1)
+    n2 = torch.cat([torch.ones_like(yaws), torch.where(ok, sq, torch.ones_like(sq))], -1)
+    ok = torch.cat([torch.ones_like(yaws, dtype=torch.bool), ok], -1)          # (..., 18)
+    # extent of both boxes along (dx, dy) and its normal (-dy, dx), both scaled by |d|: a box
+    # projects to its centre's projection +- (l/2 |d.heading| + w/2 |d.across|)
+    origin = a[..., 0:2].detach()                                  # translation only
+
+    def spans(box):
+        c, s_ = box[..., 6:7].cos(), box[..., 6:7].sin()            # (..., 1)
+        hl, hw = box[..., 3:4] / 2, box[..., 4:5] / 2
+        x, y = box[..., 0:1] - origin[..., 0:1], box[..., 1:2] - origin[..., 1:2]
+        cu = x * dx + y * dy                                        # (..., 18)
+        cv = y * dx - x * dy
+        eu = hl * (dx * c + dy * s_).abs() + hw * (dy * c - dx * s_).abs()
+        ev = hl * (dx * s_ - dy * c).abs() + hw * (dx * c + dy * s_).abs()
+        return cu, eu, cv, ev
+
+    au, aeu, av, aev = spans(a)
+    bu, beu, bv, bev = spans(b)
+    wu = torch.maximum(au + aeu, bu + beu) - torch.minimum(au - aeu, bu - beu)
+    wv = torch.maximum(av + aev, bv + bev) - torch.minimum(av - aev, bv - bev)
+    area = wu * wv / n2
     area = torch.where(ok, area, torch.full_like(area, float("inf")))
     return area.amin(-1)
 
