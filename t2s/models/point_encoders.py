@@ -1,9 +1,10 @@
 """Point-cloud encoders (LiDAR, 4D radar) built on scatter-based pillarisation, pure PyTorch.
 
 Pipeline of both encoders: points -> :func:`voxelize` (grid cell of every point by integer
-arithmetic, cells found with ``torch.unique``, per-cell sums/maxima with ``index_add_`` /
-``scatter_reduce``; no Python loop over points) -> :class:`PillarFeatureNet` (a PointNet per
-pillar, max over its points) -> :class:`PillarScatter` (dense BEV canvas) -> 2D CNN.
+arithmetic, one stable sort of the linear cell ids, cell index of every point by a cumulative
+sum over cell starts, per-cell sums/maxima with ``index_add_`` / ``scatter_reduce``; no Python
+loop over points) -> :class:`PillarFeatureNet` (a PointNet per pillar, max over its points)
+-> :class:`PillarScatter` (dense BEV canvas) -> 2D CNN.
 
 BEV convention (docs/interfaces.md): maps index ``[b, c, iy, ix]``, ``ix`` along LiDAR +x
 from ``x_min``, ``iy`` along LiDAR +y from ``y_min``; so a reference point normalised to the
