@@ -57,13 +57,25 @@ def _selector(calib: Calib, size):
     W, H = size
     to_cam = calib.sensor_to_cam
 
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
+                      [0, 4], [1, 5], [2, 6], [3, 7]])
+    near = 0.1
+
     def select(box):
-        corners = transform_points(box_corners(box[None])[0], to_cam)
-        if (corners[:, 2] <= 0.1).all():
+        corners = transform_points(box_corners(box[None])[0], to_cam)   # (8, 3) camera frame
+        front = corners[:, 2] > near
+        if not front.any():
             return None
-        if (corners[:, 2] <= 0.1).any():
-            return np.arange(H), np.arange(W)
-        uv, _ = project_to_image(corners, calib.P2)
+        pts = corners[front]
+        if not front.all():
+            # the part in front of the near plane is the hull of the front corners and the
+            # points where the box edges cross that plane
+            a, b = corners[edges[:, 0]], corners[edges[:, 1]]
+            cross = (a[:, 2] > near) != (b[:, 2] > near)
+            a, b = a[cross], b[cross]
+            lam = (near - a[:, 2]) / (b[:, 2] - a[:, 2])
+            pts = np.concatenate([pts, a + lam[:, None] * (b - a)])
+        uv, _ = project_to_image(pts, calib.P2)
         x0, y0 = np.floor(uv.min(0)).astype(int) - 1
         x1, y1 = np.ceil(uv.max(0)).astype(int) + 1
         x0, x1 = max(x0, 0), min(x1, W - 1)

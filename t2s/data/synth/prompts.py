@@ -36,9 +36,9 @@ PAPER_CUE_MIX = {("lidar",): 0.317, ("lidar", "radar"): 0.207, ("camera", "lidar
                  ("camera", "lidar", "radar"): 0.029}
 # proposal weights used by the generator (tuned once so that the realised mix lands near the
 # paper's; combinations that fail in a scene fall through to the next draw)
-PROPOSAL = {("lidar",): 0.30, ("lidar", "radar"): 0.215, ("camera", "lidar"): 0.19,
-            ("camera", "lidar", "radar"): 0.035, ("camera",): 0.11, ("radar",): 0.095,
-            ("camera", "radar"): 0.055}
+PROPOSAL = {("lidar",): 0.27, ("lidar", "radar"): 0.29, ("camera", "lidar"): 0.17,
+            ("camera", "lidar", "radar"): 0.07, ("camera",): 0.08, ("radar",): 0.07,
+            ("camera", "radar"): 0.05}
 CLASS_WEIGHTS = {"Car": 0.44, "Pedestrian": 0.27, "Cyclist": 0.21, "truck": 0.02,
                  "bicycle": 0.03, "rider": 0.03}
 APPROACH = 0.5      # m/s of absolute radial speed for approaching / receding
@@ -230,7 +230,7 @@ def sample_meaning(rng, attrs: dict, desired: int, tries: int = 40):
 
 def desired_count(rng) -> int:
     """Target size of the referred set (mean about 2.4, like the real prompts)."""
-    return int(rng.choice([1, 2, 3, 4, 5, 6, 7], p=[0.33, 0.25, 0.16, 0.11, 0.07, 0.05, 0.03]))
+    return int(rng.choice([1, 2, 3, 4, 5, 6, 7], p=[0.22, 0.22, 0.18, 0.14, 0.11, 0.07, 0.06]))
 
 
 # ----- text -----------------------------------------------------------------------------------

@@ -30,8 +30,8 @@ from .scene import Layout, Scene, snapshot
 
 # class -> (mean detections per scan at the reference range, mean RCS dBsm)
 RCS_CLASS = {
-    "Car": (13.0, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
-    "Pedestrian": (2.6, -3.0), "Cyclist": (9.0, 2.0), "bicycle": (1.6, -2.0),
+    "Car": (18.0, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
+    "Pedestrian": (7.0, -3.0), "Cyclist": (16.0, 2.0), "bicycle": (1.6, -2.0),
     "bicycle_rack": (3.0, 2.0), "moped_scooter": (4.0, 1.0), "motor": (5.0, 3.0),
     "human_depiction": (0.8, -8.0),
 }
@@ -50,8 +50,8 @@ class RadarConfig:
     azimuth_noise_deg: float = 0.6
     elevation_noise_deg: float = 1.6
     velocity_noise: float = 0.08     # m/s
-    odom_yaw_noise_deg: float = 0.35  # per scan of age
-    odom_xy_noise: float = 0.12      # m per scan of age
+    odom_yaw_noise_deg: float = 0.2   # x sqrt(scan age): odometry error of old scans
+    odom_xy_noise: float = 0.05      # m x sqrt(scan age)
 
 
 def _in_fov(points, origin, fwd, cfg):

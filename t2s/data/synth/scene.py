@@ -118,7 +118,7 @@ def make_layout(rng, kind: str) -> Layout:
     half = LANE_WIDTH / 2.0
     bands = [("ego_lane", -half, half), ("oncoming_lane", half, half + LANE_WIDTH)]
     right, left = -half, half + LANE_WIDTH
-    if kind == "cycle_lanes" or rng.random() < 0.35:
+    if kind == "cycle_lanes" or rng.random() < 0.6:
         bands.insert(0, ("cycle_lane_right", right - CYCLE_LANE_WIDTH, right))
         bands.append(("cycle_lane_left", left, left + CYCLE_LANE_WIDTH))
         right -= CYCLE_LANE_WIDTH
@@ -248,7 +248,7 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
     # moving traffic in the lanes
     for lane, yaw in (("ego_lane", 0.0), ("oncoming_lane", np.pi)):
         lo, hi = layout.band(lane)
-        n = rng.poisson(1.3 if lane == "oncoming_lane" else 0.9)
+        n = rng.poisson(2.2 if lane == "oncoming_lane" else 1.4)
         for _ in range(n):
             cls = "Car" if rng.random() < 0.85 else ("truck" if rng.random() < 0.5 else "motor")
             speed = rng.uniform(0.0, 2.0) if rng.random() < 0.15 else rng.uniform(4.0, 13.0)
@@ -264,10 +264,10 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
             lo, hi = layout.band("ego_lane" if side == "right" else "oncoming_lane")
             band = (lo, lo + 1.0) if side == "right" else (hi - 1.0, hi)
             lane = "ego_lane" if side == "right" else "oncoming_lane"
-            n = rng.poisson(0.9)
+            n = rng.poisson(1.5)
         else:
             lane = f"cycle_lane_{side}"
-            n = rng.poisson(2.2)
+            n = rng.poisson(5.0)
         for _ in range(n):
             speed = 0.0 if rng.random() < 0.12 else rng.uniform(2.5, 7.5)
             y = 0.5 * (band[0] + band[1]) + rng.normal(0, 0.2)
@@ -284,7 +284,7 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
     # pedestrians and sidewalk furniture
     for side in ("sidewalk_right", "sidewalk_left"):
         lo, hi = layout.band(side)
-        for _ in range(rng.poisson(3.2)):
+        for _ in range(rng.poisson(7.0)):
             yaw0 = 0.0 if rng.random() < 0.5 else np.pi
             speed = 0.0 if rng.random() < 0.35 else rng.uniform(0.7, 1.9)
             yaw = yaw0 + rng.normal(0, 0.1) if speed > 0 else rng.uniform(-np.pi, np.pi)
@@ -341,11 +341,11 @@ _SHAPES = {
     "Car": [(0.0, 0.0, 0.18, 0.58, 1.0, 1.0, "body"), (-0.06, 0.0, 0.58, 1.0, 0.55, 0.9, "body")],
     "truck": [(0.4, 0.0, 0.15, 0.85, 0.2, 1.0, "body"), (-0.1, 0.0, 0.2, 1.0, 0.78, 1.0, "body")],
     "vehicle_other": [(0.0, 0.0, 0.15, 1.0, 1.0, 1.0, "body")],
-    "Pedestrian": [(0.0, 0.0, 0.0, 0.48, 0.45, 0.55, "legs"), (0.0, 0.0, 0.48, 0.86, 0.5, 0.95, "body"),
-                   (0.0, 0.0, 0.86, 1.0, 0.33, 0.36, "skin")],
+    "Pedestrian": [(0.0, 0.0, 0.0, 0.48, 0.6, 0.7, "legs"), (0.0, 0.0, 0.48, 0.86, 0.7, 1.0, "body"),
+                   (0.0, 0.0, 0.86, 1.0, 0.38, 0.4, "skin")],
     "human_depiction": [(0.0, 0.0, 0.0, 1.0, 0.3, 1.0, "body")],
-    "Cyclist": [(0.0, 0.0, 0.05, 0.52, 1.0, 0.14, "frame"), (-0.12, 0.0, 0.3, 0.55, 0.25, 0.55, "legs"),
-                (-0.1, 0.0, 0.55, 0.88, 0.3, 0.9, "body"), (-0.05, 0.0, 0.88, 1.0, 0.17, 0.36, "skin")],
+    "Cyclist": [(0.0, 0.0, 0.05, 0.52, 1.0, 0.3, "frame"), (-0.12, 0.0, 0.3, 0.55, 0.35, 0.75, "legs"),
+                (-0.1, 0.0, 0.55, 0.88, 0.4, 1.0, "body"), (-0.05, 0.0, 0.88, 1.0, 0.2, 0.4, "skin")],
     "bicycle": [(0.0, 0.0, 0.05, 1.0, 1.0, 0.2, "body")],
     "bicycle_rack": [(0.0, 0.4, 0.0, 1.0, 1.0, 0.06, "body"), (0.0, -0.4, 0.0, 1.0, 1.0, 0.06, "body"),
                      (0.0, 0.0, 0.8, 1.0, 1.0, 1.0, "body")],

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ...geometry import (alpha_from_rot, boxes_to_2d, invert_transform,
-                         lidar_boxes_to_camera_labels, to_homogeneous)
+from ...geometry import (alpha_from_rot, boxes_to_2d,
+                         lidar_boxes_to_camera_labels, wrap_angle)
 from ...io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from ..calib import format_calib
 from ..kitti import Labels, format_labels
@@ -146,7 +146,8 @@ def generate_frame(spec: SynthSpec, index: int, lidar_cfg: LidarConfig = LidarCo
                      "velocity": [float(v) for v in o.velocity],
                      "moving": bool(o.moving), "referred": False, "lane": o.lane,
                      "visible": bool(hits[i] >= MIN_LIDAR_HITS), "scene_object": int(i)})
-    ann_boxes = boxes[ann]
+    ann_boxes = boxes[ann].copy()
+    ann_boxes[:, 6] = wrap_angle(ann_boxes[:, 6])
     attrs = object_attributes(ann_boxes, objs)
     meaning, mask = sample_meaning(prng, attrs, desired_count(prng))
     if meaning is None:
