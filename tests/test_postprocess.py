@@ -163,11 +163,15 @@ def test_class_rules():
     ("the cyclist overtaking the car on the left", "Cyclist"),
     ("a bike rider moving fast", "Cyclist"),
     ("the man riding a bicycle behind the truck", "Cyclist"),
-    ("the person on a bike", "Cyclist"),
+    ("people riding bicycles in the bike lane", "Cyclist"),
+    ("the person on a bike", "rider"),
+    ("the riders next to the cyclist", "rider"),
+    ("At the pedestrian crossing ahead, the white car", "Car"),
     ("the truck unloading", "truck"),
     ("the parked bicycle near the cars", "bicycle"),
     ("a motorcyclist", "motor"),
     ("the fastest moving object in the scene", None),
+    ("the moving object in the bike lane on the left", None),
     ("", None),
 ])
 def test_class_from_prompt(text, cls):

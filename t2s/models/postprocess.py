@@ -51,12 +51,16 @@ PAPER_RANGE = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
 
 # ---- class from the prompt ------------------------------------------------------------------
 _PERSON = r"(?:person|persons|people|man|men|woman|women|guy|boy|girl|kid|kids|child|children|someone|individual)"
-_RIDE = r"(?:\s+(?:who\s+is\s+|that\s+is\s+|is\s+)?(?:riding|on|cycling\s+on)\s+(?:a|the|his|her|their)?\s*(?:bike|bicycle|cycle)s?)"
+_RIDE = r"(?:\s+(?:who\s+(?:is|are)\s+|that\s+(?:is|are)\s+|is\s+|are\s+)?(?:riding|cycling\s+on)\s+(?:a|the|his|her|their)?\s*(?:bike|bicycle|cycle)s?)"
 _CLASS_PATTERNS = [
     # ridden bicycles first (longest match wins at a given position)
     (_PERSON + _RIDE, "Cyclist"),
     (r"(?:bike|bicycle|cycle)\s+riders?", "Cyclist"),
-    (r"(?:cyclists?|bicyclists?|bikers?|riders?)", "Cyclist"),
+    (r"(?:cyclists?|bicyclists?|bikers?)", "Cyclist"),
+    # VoD's `rider` is the person on a bicycle (its Cyclist box holds bicycle and rider)
+    (r"(?:riders?|" + _PERSON[3:-1] + r")\s+on\s+(?:a|the|his|her|their)?\s*(?:bike|bicycle)s?",
+     "rider"),
+    (r"riders?", "rider"),
     (r"(?:pedestrians?|walkers?|" + _PERSON[3:-1] + r")", "Pedestrian"),
     (r"(?:cars?|vehicles?|sedans?|automobiles?|suvs?|hatchbacks?|taxis?|cabs?)", "Car"),
     (r"(?:trucks?|lorry|lorries)", "truck"),
@@ -65,6 +69,10 @@ _CLASS_PATTERNS = [
     (r"(?:bicycles?|bikes?)", "bicycle"),
 ]
 _CLASS_RE = [(re.compile(r"\b" + p + r"\b", re.IGNORECASE), c) for p, c in _CLASS_PATTERNS]
+# places named after a class, removed before matching ("at the pedestrian crossing")
+_PLACES = re.compile(r"\b(?:at|on|in|into|along|near|by|before|after|to|across|over|from)\s+(?:the|a)\s+"
+                     r"(?:pedestrian|zebra|bike|bicycle|cycle)\s+(?:crossings?|lanes?|paths?)\b",
+                     re.IGNORECASE)
 
 
 def class_from_prompt(text: str | None) -> str | None:
@@ -72,14 +80,19 @@ def class_from_prompt(text: str | None) -> str | None:
 
     Synonyms: car / vehicle / sedan / automobile / SUV / taxi -> ``Car``; pedestrian / person /
     people / man / woman / walker / child -> ``Pedestrian``; cyclist / bicyclist / biker /
-    rider / bike rider / "person riding a bicycle" -> ``Cyclist``; truck -> ``truck``, moped /
-    scooter -> ``moped_scooter``, motorcycle -> ``motor``, a bicycle not ridden ->
-    ``bicycle``.  When several classes are named, the first mention is taken (the referred
-    object is the head noun in "the cyclist behind the parked car"); at the same position
-    the longer phrase wins ("man riding a bike" is a Cyclist).
+    bike rider / "person riding a bicycle" -> ``Cyclist``; rider / "person on a bike" ->
+    ``rider`` (VoD labels the person on a bicycle apart from the Cyclist box); truck / lorry
+    -> ``truck``; moped / scooter -> ``moped_scooter``; motorcycle -> ``motor``; a bicycle
+    alone -> ``bicycle``.
+
+    When several classes are named, the first mention wins (the referred object is the head
+    noun in "the cyclist behind the parked car"); at the same position the longer phrase
+    wins ("man riding a bike" is a Cyclist, not a Pedestrian).  Places named after a class
+    ("at the pedestrian crossing", "in the bike lane") are skipped.
     """
     if not text:
         return None
+    text = _PLACES.sub(lambda m: " " * len(m.group(0)), text)
     best = None  # (start, -length, class)
     for rx, cls in _CLASS_RE:
         m = rx.search(text)
