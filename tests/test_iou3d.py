@@ -251,3 +251,17 @@ def test_box_code_round_trip_and_layout():
         encode_boxes(torch.zeros(3, 6))
     with pytest.raises(ValueError, match="last dimension"):
         decode_boxes(torch.zeros(3, 7))
+
+
+def test_gradients_are_correct_and_giou_pulls_disjoint_boxes_together():
+    a = torch.tensor([[0.2, -0.1, 0.1, 3.0, 1.6, 1.4, 0.35],
+                      [5.0, 1.0, 0.0, 2.0, 1.0, 1.0, -0.8]], dtype=torch.float64, requires_grad=True)
+    b = torch.tensor([[0.9, 0.4, -0.2, 2.5, 1.9, 1.2, -0.4],
+                      [5.5, 1.3, 0.3, 1.5, 1.2, 1.1, 0.5]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, y: iou_giou3d(x, y, aligned=True), (a, b))
+    assert torch.autograd.gradcheck(lambda x, y: iou3d(x, y), (a, b))
+    # disjoint: IoU has no gradient, GIoU moves a towards b
+    a = torch.tensor([[0.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.3]], dtype=torch.float64, requires_grad=True)
+    b = torch.tensor([[6.0, 2.0, 0.0, 2.0, 1.0, 1.0, -0.2]], dtype=torch.float64)
+    giou3d(a, b, aligned=True).sum().backward()
+    assert a.grad[0, 0] > 0 and a.grad[0, 1] > 0

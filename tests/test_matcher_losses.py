@@ -253,3 +253,19 @@ def test_loss_decreases_on_free_parameters():
     for b, (q, t) in enumerate(idx):
         iou = iou3d(decode_boxes(codes[-1, b, q].detach()), targets[b]["boxes"][t], aligned=True)
         assert (iou > 0.8).all(), iou
+
+
+def test_zero_initialised_head_gives_finite_loss_and_gradients():
+    """A zero-initialised regression layer predicts sin = cos = 0 and identical boxes."""
+    g = torch.Generator().manual_seed(9)
+    targets = [_targets(g, 2), {"boxes": torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]]),
+                                "labels": torch.tensor([1])}]
+    logits = torch.full((3, 2, 6), -4.6, requires_grad=True)
+    codes = torch.zeros(3, 2, 6, 8, requires_grad=True)
+    cls = torch.zeros(3, 2, 6, 13, requires_grad=True)
+    out = GroundingCriterion()({"logits": logits, "boxes": codes, "class_logits": cls}, targets)
+    assert all(torch.isfinite(v).all() for v in out.values())
+    out["total"].backward()
+    for t in (logits, codes, cls):
+        assert torch.isfinite(t.grad).all()
+    assert codes.grad.abs().sum() > 0
