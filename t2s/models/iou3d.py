@@ -22,12 +22,13 @@ Method (3D = BEV area x height overlap):
    minimum over 18 directions (both yaws and the 16 corner-to-corner directions) is exact.
    Corner pairs closer than 1e-4 x the box size are skipped (their direction is noise and
    would give huge gradients); the result is then still an enclosing rectangle, so
-   ``GIoU <= IoU`` and ``GIoU >= -1`` hold.  Option
-   ``enclosing="aligned"`` uses the axis-aligned BEV box of the 8 corners instead (cheaper,
-   not rotation invariant).
+   ``GIoU <= IoU`` and ``GIoU >= -1`` hold.  Option ``enclosing="aligned"`` uses the
+   axis-aligned BEV box of the 8 corners instead (cheaper, not rotation invariant).
 
-Robustness: no square roots, every denominator guarded, the angle sort detached, so the
-gradient is finite for identical, touching, collinear, nested and disjoint boxes.  Inputs
+Robustness: no square root on the autograd path (only in detached validity tests), every
+denominator guarded, the angle sort detached, so the gradient is finite for identical,
+touching, collinear, nested and disjoint boxes.  Pairs whose circumscribed circles do not
+meet skip the clipping (their intersection is exactly 0).  Inputs
 in half precision are computed in float32.  Accuracy against the exact float64 polygon IoU
 (``t2s.eval.iou``) is tested in ``tests/test_iou3d.py``.
 """
