@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import tempfile
 from pathlib import Path
 
@@ -119,14 +120,18 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     try:
         state = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated zip, foreign pickle, unsupported globals ...
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        if "zip" in msg.lower() or "eof" in msg.lower() or "central directory" in msg.lower():
-            why = "corrupt or truncated"
-        elif "weights_only" in msg or "Unsupported global" in msg:
-            why = "holds objects other than tensors and plain containers"
+        text = re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip()
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()] or [type(e).__name__]
+        msg = next((ln for ln in lines if "Unsupported global" in ln), lines[0])
+        low = text.lower()
+        if "zip" in low or "eof" in low or "central directory" in low:
+            why = "is corrupt or truncated"
+        elif "weights only" in low or "weights_only" in low or "unsupported global" in low:
+            why = "holds objects other than tensors and plain containers (refused by " \
+                  "torch.load(weights_only=True))"
         else:
-            why = "unreadable"
-        raise CheckpointError(f"{p}: checkpoint is {why} ({size} bytes): {msg}") from None
+            why = "is unreadable"
+        raise CheckpointError(f"{p}: checkpoint {why} ({size} bytes): {msg}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a t2s checkpoint (no 'format': '{FORMAT}' entry)")
     if state.get("version") != VERSION:

@@ -1,0 +1,44 @@
+"""``python -m t2s evaluate RUN_DIR/checkpoint --split val [--drop camera|lidar|radar] [--drop-each]``.
+
+Writes KITTI predictions (with projected 2D boxes) and ``report.json`` / ``report.md`` under
+``RUN_DIR/eval/<split>[_drop-<m>]/`` (or ``--out``) and prints the Markdown report.
+"""
+from __future__ import annotations
+
+
+def add_arguments(p):
+    p.add_argument("checkpoint", help="checkpoint file (RUN_DIR/checkpoint) or run folder")
+    p.add_argument("--split", default=None, help="split to evaluate (default: eval.split, 'val')")
+    p.add_argument("--drop", action="append", default=[],
+                   choices=("camera", "lidar", "radar"),
+                   help="remove a sensor at inference (modality dropout); repeatable")
+    p.add_argument("--drop-each", action="store_true",
+                   help="also evaluate with every single sensor of the model removed")
+    p.add_argument("--out", default=None, help="output folder (default RUN_DIR/eval/<split>)")
+    p.add_argument("--max-frames", type=int, default=0, help="evaluate the first N frames only")
+    p.add_argument("--device", default="cpu", help="cpu | cuda")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="config overrides applied to the checkpoint's config, e.g. "
+                        "data.root=PATH eval.score_threshold=0.05 (model keys must match)")
+
+
+def run(args) -> int:
+    import sys
+
+    from ..config import ConfigError
+    from ..engine.checkpoint import CheckpointError
+    from ..engine.infer import evaluate_checkpoint
+    from ..errors import DataError
+
+    try:
+        report = evaluate_checkpoint(args.checkpoint, split=args.split, drop=tuple(args.drop),
+                                     drop_each=args.drop_each, out_dir=args.out,
+                                     overrides=args.overrides, max_frames=args.max_frames,
+                                     device=args.device)
+    except (ConfigError, CheckpointError, DataError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from pathlib import Path
+    print((Path(report["out_dir"]) / "report.md").read_text())
+    print(f"wrote {report['out_dir']}/report.json, report.md and pred/")
+    return 0

@@ -1,0 +1,299 @@
+"""Evaluation of a model or a checkpoint on a split: predictions, KITTI files, the report.
+
+Pipeline per frame: ``make_sample`` (no flip; range filtering of the *inputs* as in training)
+-> ``model(batch, drop)`` -> :func:`t2s.models.postprocess.postprocess` (score >= 0.1, NMS 0.2,
+<= 300 boxes, range) -> LiDAR boxes with scores and class names -> KITTI lines with projected
+2D boxes (:func:`t2s.eval.kitti_io.write_predictions`, one file per frame, empty when no box).
+
+Scored against the frame's referred labels as released (``label_2``, not range-filtered: a
+referred object outside the model's range counts as missed, as in the official evaluation):
+
+* the VoD protocol (:func:`t2s.eval.vod_protocol.evaluate_vod`): EAA and DCA, per-class 3D /
+  BEV / 2D AP with R11 and R40, AOS, mAP and mAOS;
+* grounding accuracy (:mod:`t2s.eval.grounding`): Acc@0.25 / Acc@0.5 / mean IoU of the
+  top-1 box per prompt. The top-1 box is the highest-scoring query of the last decoder layer,
+  taken *before* the score threshold, so every prompt has exactly one answer;
+* breakdowns (:mod:`t2s.eval.breakdown`) by required cue set and by class;
+* modality dropout: the same model evaluated with one sensor removed (``drop``), for each
+  single sensor of the model when asked (``drop_each``).
+
+The report is written as ``report.json`` and ``report.md`` (atomically) in the output folder,
+with ``pred/`` (KITTI predictions of the full-sensor run) and ``pred_drop-<m>/`` beside them.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import Config, config_from_dict
+from ..data.dataset import make_sample, collate
+from ..data.kitti import Labels
+from ..io import atomic_write_json, atomic_write_text
+from .checkpoint import load_checkpoint, load_model_state
+
+REPORT_KEYS = ("checkpoint", "step", "split", "frames", "sensors", "drop", "EAA", "DCA",
+               "grounding", "breakdown", "dropout", "timing")
+
+
+def _eval_dataset(cfg: Config, split: str):
+    from ..data.dataset import GroundingDataset
+    return GroundingDataset(cfg.data.root, split, sensors=cfg.model.sensors,
+                            point_range=cfg.model.point_range,
+                            image_scale=cfg.data.image_scale, train=False,
+                            range_filter=cfg.data.range_filter)
+
+
+@torch.no_grad()
+def predict(model, dataset, cfg: Config, drop=(), max_frames: int = 0, device="cpu",
+            progress: bool = False) -> list:
+    """Run the model over the dataset's frames -> one record a frame::
+
+        {"frame_id", "frame" (t2s.data.vod.Frame), "boxes" (K, 7) LiDAR, "scores" (K,),
+         "labels" (K,) class names, "top1_box" (7,), "top1_score", "top1_label"}
+    """
+    from ..models.box_coder import decode_boxes
+    from ..models.postprocess import postprocess
+
+    model.eval()
+    e = cfg.eval
+    ids = dataset.ids[:max_frames] if max_frames else dataset.ids
+    bs = max(1, e.batch_size)
+    out = []
+    chunks = range(0, len(ids), bs)
+    if progress:
+        from tqdm.auto import tqdm
+        chunks = tqdm(chunks, desc=f"eval {dataset.split}", dynamic_ncols=True)
+    for start in chunks:
+        frames = [dataset.root.frame(i, split=dataset.split) for i in ids[start:start + bs]]
+        samples = [make_sample(f, dataset.modalities, dataset.point_range, dataset.image_scale,
+                               flip=False, range_filter=dataset.range_filter) for f in frames]
+        batch = collate(samples)
+        if device != "cpu":
+            from .train import to_device
+            batch = to_device(batch, torch.device(device))
+        outputs = model(batch, drop=tuple(drop))
+        kept = postprocess(outputs, prompts=batch["prompts"], score_threshold=e.score_threshold,
+                           nms=e.nms, nms_threshold=e.nms_threshold, max_boxes=e.max_boxes,
+                           point_range=tuple(cfg.model.point_range),
+                           class_rule=cfg.model.class_rule)
+        logits = outputs["logits"][-1]                                 # (B, Nq)
+        codes = outputs["boxes"][-1]                                   # (B, Nq, 8)
+        top = logits.argmax(-1)                                        # (B,)
+        top_boxes = decode_boxes(codes[torch.arange(len(top)), top].float()).cpu().numpy()
+        top_scores = logits.gather(1, top[:, None])[:, 0].sigmoid().cpu().numpy()
+        top_labels = _top1_labels(outputs, top, batch["prompts"], cfg)
+        for b, (frame, res) in enumerate(zip(frames, kept)):
+            out.append({"frame_id": frame.frame_id, "frame": frame,
+                        "boxes": res["boxes"].numpy().astype(np.float64).reshape(-1, 7),
+                        "scores": res["scores"].numpy().astype(np.float64).reshape(-1),
+                        "labels": np.asarray(res["labels"], dtype=str).reshape(-1),
+                        "top1_box": top_boxes[b].astype(np.float64),
+                        "top1_score": float(top_scores[b]), "top1_label": top_labels[b]})
+    return out
+
+
+def _top1_labels(outputs, top, prompts, cfg) -> list:
+    from ..data.kitti import VOD_CLASSES
+    from ..models.postprocess import class_from_prompt
+    cls = outputs.get("class_logits")
+    names = []
+    for b in range(len(top)):
+        name = class_from_prompt(prompts[b]) if cfg.model.class_rule == "prompt" else None
+        if name is None and cls is not None:
+            idx = int(cls[-1][b, top[b]].argmax())
+            name = VOD_CLASSES[idx] if cls.shape[-1] == len(VOD_CLASSES) else str(idx)
+        names.append(name or "DontCare")
+    return names
+
+
+def _labels_of(rec) -> Labels:
+    from ..eval.kitti_io import predictions_to_labels
+    f = rec["frame"]
+    return predictions_to_labels(rec["boxes"], rec["scores"], rec["labels"], f.calib_lidar,
+                                 f.image_size)
+
+
+def write_kitti(records, folder) -> Path:
+    """One KITTI prediction file per frame (empty when no box) with projected 2D boxes."""
+    from ..eval.kitti_io import write_predictions
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for rec in records:
+        f = rec["frame"]
+        write_predictions(folder, f.frame_id, rec["boxes"], rec["scores"], rec["labels"],
+                          f.calib_lidar, f.image_size)
+    return folder
+
+
+def score_records(records) -> dict:
+    """VoD protocol + grounding accuracy + breakdowns of one prediction set."""
+    from ..eval.vod_protocol import evaluate_vod
+    gt = [rec["frame"].labels for rec in records]
+    dt = [_labels_of(rec) for rec in records]
+    vod = evaluate_vod(gt, dt)
+    grounding, breakdown = _grounding(records, gt, dt)
+    return {"EAA": vod["EAA"], "DCA": vod["DCA"], "grounding": grounding,
+            "breakdown": breakdown}
+
+
+def _grounding(records, gt, dt):
+    from ..eval import grounding as G
+    top1 = [rec["top1_box"][None] for rec in records]
+    targets = [np.asarray(rec["frame"].boxes, dtype=np.float64).reshape(-1, 7) for rec in records]
+    acc = G.grounding_accuracy(top1, targets, scene_classes=[_scene_classes(r["frame"]) for r in records],
+                               target_classes=[list(r["frame"].classes) for r in records])
+    from ..eval import breakdown as Bd
+    cues = [tuple(r["frame"].cues) if r["frame"].cues is not None else None for r in records]
+    bd = Bd.breakdown(gt, dt, top1, targets, cues=cues,
+                      classes=[list(r["frame"].classes) for r in records])
+    return acc, bd
+
+
+def _scene_classes(frame):
+    if frame.all_labels is not None:
+        return list(frame.all_labels.name)
+    return None
+
+
+def summary_metrics(scores: dict) -> dict:
+    """Flat numbers for logs and learning curves."""
+    out = {"EAA_mAP": scores["EAA"]["mAP_3d_R11"], "EAA_mAP_R40": scores["EAA"]["mAP_3d_R40"],
+           "DCA_mAP": scores["DCA"]["mAP_3d_R11"], "EAA_mAOS": scores["EAA"]["mAOS_R11"]}
+    for c in ("Car", "Pedestrian", "Cyclist"):
+        out[f"EAA_{c}"] = scores["EAA"][c]["3d_R11"]
+    g = scores.get("grounding") or {}
+    for k in ("Acc@0.25", "Acc@0.5", "mean_iou"):
+        if k in g:
+            out[k] = g[k]
+    return out
+
+
+def evaluate_model(model, cfg: Config, max_frames: int = 0, split: str | None = None) -> dict:
+    """Periodic evaluation used by the training loop: summary numbers on the val split."""
+    ds = _eval_dataset(cfg, split or cfg.data.val_split)
+    dev = next(model.parameters()).device
+    recs = predict(model, ds, cfg, max_frames=max_frames, device=str(dev) if dev.type != "cpu" else "cpu")
+    return summary_metrics(score_records(recs))
+
+
+def load_for_eval(checkpoint, overrides=(), device="cpu"):
+    """Model (weights loaded, eval mode) and Config from a checkpoint file or run folder."""
+    from ..models.tsformer import build_model
+    state = load_checkpoint(checkpoint)
+    cfg = config_from_dict(state["config"], source=f"{state['path']} (config)")
+    cfg.override(overrides)
+    cfg.validate()
+    model = build_model(cfg.model)
+    load_model_state(model, state)
+    model.to(device).eval()
+    return model, cfg, state
+
+
+def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each: bool = False,
+                        out_dir=None, overrides=(), max_frames: int = 0, device: str = "cpu",
+                        progress: bool = True) -> dict:
+    """The full report of one checkpoint; writes KITTI files, report.json and report.md."""
+    model, cfg, state = load_for_eval(checkpoint, overrides, device)
+    split = split or cfg.eval.split
+    ds = _eval_dataset(cfg, split)
+    ckpt_path = Path(state["path"])
+    tag = split + "".join(f"_drop-{m}" for m in drop)
+    out_dir = Path(out_dir) if out_dir else ckpt_path.parent / "eval" / tag
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    t0 = time.perf_counter()
+    recs = predict(model, ds, cfg, drop=drop, max_frames=max_frames, device=device,
+                   progress=progress)
+    seconds = time.perf_counter() - t0
+    write_kitti(recs, out_dir / "pred")
+    main = score_records(recs)
+    dropout = {_drop_name(drop): summary_metrics(main)}
+    present = [m for m in model.modalities if m not in drop]
+    runs = list(cfg.eval.drops)
+    if drop_each and len(present) > 1:
+        runs += [m for m in present if m not in runs]
+    for m in runs:
+        if m in drop or m not in present or len(present) < 2:
+            continue
+        d = tuple(drop) + (m,)
+        r = predict(model, ds, cfg, drop=d, max_frames=max_frames, device=device)
+        write_kitti(r, out_dir / f"pred_drop-{m}")
+        dropout[_drop_name(d)] = summary_metrics(score_records(r))
+    report = {
+        "checkpoint": str(ckpt_path), "step": int(state["step"]), "split": split,
+        "frames": len(recs), "sensors": cfg.model.sensors, "drop": list(drop),
+        "EAA": main["EAA"], "DCA": main["DCA"], "grounding": main["grounding"],
+        "breakdown": main["breakdown"], "dropout": dropout,
+        "timing": {"seconds": round(seconds, 3),
+                   "frames_per_s": round(len(recs) / max(seconds, 1e-9), 3)},
+    }
+    atomic_write_json(out_dir / "report.json", _jsonable(report))
+    atomic_write_text(out_dir / "report.md", report_markdown(report))
+    report["out_dir"] = str(out_dir)
+    return report
+
+
+def _drop_name(drop) -> str:
+    return "none" if not drop else "-" + "-".join(drop)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def _f(v) -> str:
+    return "-" if v is None else (f"{v:.2f}" if isinstance(v, (float, int)) else str(v))
+
+
+def report_markdown(r: dict) -> str:
+    lines = [f"# Evaluation of `{Path(r['checkpoint']).name}` (step {r['step']})", "",
+             f"Split `{r['split']}`, {r['frames']} frames, sensors {r['sensors']}"
+             + (f", dropped: {', '.join(r['drop'])}" if r["drop"] else "") + ".", "",
+             "## VoD protocol (3D AP, %, R11 / R40)", "",
+             "| region | Car | Pedestrian | Cyclist | mAP R11 | mAP R40 | mAOS R11 | mAOS R40 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for reg in ("EAA", "DCA"):
+        x = r[reg]
+        lines.append(f"| {reg} | " + " | ".join(
+            f"{_f(x[c]['3d_R11'])} / {_f(x[c]['3d_R40'])}" for c in ("Car", "Pedestrian", "Cyclist"))
+            + f" | {_f(x['mAP_3d_R11'])} | {_f(x['mAP_3d_R40'])} | {_f(x['mAOS_R11'])} | "
+              f"{_f(x['mAOS_R40'])} |")
+    lines += ["", "BEV AP R11: " + ", ".join(
+        f"{reg} {c} {_f(r[reg][c]['bev_R11'])}" for reg in ("EAA", "DCA")
+        for c in ("Car", "Pedestrian", "Cyclist")), ""]
+    g = r.get("grounding") or {}
+    lines += ["## Grounding (top-1 box per prompt)", "", "| | " + " | ".join(g) + " |",
+              "|---|" + "---|" * len(g), "| all | " + " | ".join(_f(v) if not isinstance(v, dict)
+                                                               else "(see JSON)" for v in g.values()) + " |", ""]
+    bd = r.get("breakdown") or {}
+    for name, table in bd.items():
+        if not isinstance(table, dict) or not table:
+            continue
+        cols = sorted({k for v in table.values() if isinstance(v, dict) for k in v
+                       if not isinstance(v[k], dict)})
+        lines += [f"## Breakdown by {name}", "", "| " + name + " | " + " | ".join(cols) + " |",
+                  "|---|" + "---|" * len(cols)]
+        for key, v in table.items():
+            if isinstance(v, dict):
+                lines.append(f"| {key} | " + " | ".join(_f(v.get(c)) for c in cols) + " |")
+        lines.append("")
+    lines += ["## Modality dropout (EAA / DCA mAP, Acc@0.25, Acc@0.5)", "",
+              "| dropped | EAA mAP | DCA mAP | Acc@0.25 | Acc@0.5 |", "|---|---|---|---|---|"]
+    for k, v in r["dropout"].items():
+        lines.append(f"| {k} | {_f(v.get('EAA_mAP'))} | {_f(v.get('DCA_mAP'))} | "
+                     f"{_f(v.get('Acc@0.25'))} | {_f(v.get('Acc@0.5'))} |")
+    lines += ["", f"Inference: {r['timing']['seconds']} s, {r['timing']['frames_per_s']} frames/s.", ""]
+    return "\n".join(lines)
