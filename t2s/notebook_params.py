@@ -38,6 +38,8 @@ INJECTED_HEADER = "# Parameters"
 #: parameters that say *where* to write, not *what* to compute: never part of a run name
 LOCATION_PARAMS = ("out_dir", "runs_root")
 METRICS_FILE = "metrics.json"
+#: names of :class:`Params` attributes and dict methods, which a parameter would shadow
+RESERVED = frozenset({"run_dir", "notebook", "declared", "changed"} | set(dir(dict)))
 
 
 def repo_root() -> Path:
@@ -84,6 +86,9 @@ def parse_parameters_source(source: str, where: str = "parameters cell") -> Decl
                              f"literal (derive values in the next cell)") from None
         if name in out:
             raise ValueError(f"{where}, line {node.lineno}: parameter {name!r} declared twice")
+        if name in RESERVED:
+            raise ValueError(f"{where}, line {node.lineno}: {name!r} is reserved (an attribute "
+                             f"of the bound parameters); choose another name")
         line = lines[node.lineno - 1]
         annotation = ast.unparse(node.annotation)
         # keep the cell readable by ``papermill --help-notebook`` (one '=' a line, simple

@@ -19,43 +19,38 @@ from .notebook_params import resolve
 # --------------------------------------------------------------------------------------
 # Data
 # --------------------------------------------------------------------------------------
-def synthetic_ready(root, frames: int) -> bool:
-    """True when ``root`` holds a finished synthetic set of at least ``frames`` frames."""
-    root = Path(root)
-    marker = root / "synth.json"
-    if not marker.exists():
-        return False
+def synthetic_meta(root) -> dict | None:
+    """The parameters a synthetic root was written with (its ``synth.json``), or None."""
+    p = Path(root) / "synth.json"
     try:
-        meta = json.loads(marker.read_text())
-    except json.JSONDecodeError:
-        return False
-    return int(meta.get("frames", 0)) >= frames
+        return json.loads(p.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
 
 
 def ensure_synthetic(root, frames: int, seed: int = 0, image_scale: float = 0.25,
-                     log=print) -> Path:
-    """Write the synthetic benchmark into ``root`` unless a finished one is there already.
+                     log=print, progress: bool = False) -> Path:
+    """Write (or finish) the synthetic benchmark in ``root``; frames already written are
+    skipped by the generator, so a complete root costs only a check.
 
-    Calls ``python -m t2s synth ROOT --frames N --seed S --image-scale F`` in-process and
-    writes ``ROOT/synth.json`` (the parameters) last, so a half-written set is redone.
+    A root written earlier with at least ``frames`` frames is kept with its own parameters
+    (a bigger set serves a smaller request).
     """
     root = resolve(root)
-    if synthetic_ready(root, frames):
-        log(f"[data] synthetic set present: {root} (skip)")
-        return root
+    meta = synthetic_meta(root)
+    if meta and int(meta.get("frames", 0)) >= frames:
+        frames, seed = int(meta["frames"]), int(meta.get("seed", seed))
+        image_scale = float(meta.get("image_scale", image_scale))
     from .cli import main as cli_main
-    log(f"[data] writing {frames} synthetic frames (seed {seed}, image scale {image_scale}) "
-        f"-> {root}")
+    log(f"[data] synthetic set: {frames} frames (seed {seed}, image scale {image_scale}) "
+        f"in {root}")
     t0 = time.monotonic()
-    rc = cli_main(["synth", str(root), "--frames", str(frames), "--seed", str(seed),
-                   "--image-scale", str(image_scale)])
+    argv = ["synth", str(root), "--frames", str(frames), "--seed", str(seed),
+            "--image-scale", str(image_scale)] + ([] if progress else ["--quiet"])
+    rc = cli_main(argv)
     if rc:
-        raise RuntimeError(f"t2s synth failed with exit status {rc} (root {root})")
-    from .io import atomic_write_json
-    atomic_write_json(root / "synth.json", {"frames": frames, "seed": seed,
-                                            "image_scale": image_scale,
-                                            "seconds": round(time.monotonic() - t0, 1)})
-    log(f"[data] done in {time.monotonic() - t0:.0f} s")
+        raise RuntimeError(f"python -m t2s {' '.join(argv)} failed with exit status {rc}")
+    log(f"[data] ready in {time.monotonic() - t0:.1f} s")
     return root
 
 
@@ -64,7 +59,7 @@ def data_root(path, synthetic_frames: int = 0, seed: int = 0, image_scale: float
     """A notebook's ``data_root`` parameter: an existing VoD-layout root (real Talk2Sensors
     or synthetic) is used as is; with ``synthetic_frames > 0`` a missing root is generated."""
     root = resolve(path)
-    if (root / "lidar").is_dir() and not (root / "synth.json").exists():
+    if (root / "lidar").is_dir() and synthetic_meta(root) is None:
         return root       # a real (or hand-made) VoD-layout root
     if synthetic_frames > 0:
         return ensure_synthetic(root, synthetic_frames, seed, image_scale, log)
@@ -167,3 +162,127 @@ def seconds_per_frame(model, cfg, frames, drop=(), warmup: int = 1) -> float:
     for b in batches:
         predict(model, cfg, b, drop)
     return (time.perf_counter() - t0) / max(1, len(batches))
+
+
+# --------------------------------------------------------------------------------------
+# One training run from notebook parameters (notebooks/02_train, the sweeps, the demo)
+# --------------------------------------------------------------------------------------
+#: breakdown cue keys of t2s.eval.breakdown -> the cue-group names of the paper's figures
+CUE_GROUPS = {"C": "camera only", "L": "LiDAR only", "R": "radar only", "C+L": "camera+LiDAR",
+              "C+R": "camera+radar", "L+R": "LiDAR+radar", "C+L+R": "camera+LiDAR+radar"}
+MODEL_KNOBS = ("sensors", "text_encoder", "sampler", "fusion", "gate", "topk", "text_ca")
+
+
+def _yaml_scalar(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return str(v)
+
+
+def train_config(preset: str, data_root, overrides=(), threads: int = 0, **knobs):
+    """Config from a preset (``tiny | lite | paper`` or a YAML file) + the notebook's knobs.
+
+    ``knobs``: model fields (``sensors``, ``sampler``, ...) and ``epochs``, ``max_steps``,
+    ``time_budget_s``, ``seed``; empty strings / None keep the preset's value. ``overrides``:
+    extra dotted ``key=value`` items (applied last).
+    """
+    from .config import load_config
+    train_keys = {"epochs": "train.epochs", "max_steps": "train.max_steps",
+                  "time_budget_s": "train.time_budget_s", "seed": "train.seed"}
+    items = [f"data.root={resolve(data_root)}"]
+    for k, v in knobs.items():
+        if v is None or v == "":
+            continue
+        key = train_keys.get(k) or (f"model.{k}" if k in MODEL_KNOBS else None)
+        if key is None:
+            raise ValueError(f"unknown training knob {k!r}; use {MODEL_KNOBS} or "
+                             f"{tuple(train_keys)}")
+        items.append(f"{key}={_yaml_scalar(v)}")
+    if threads:
+        items.append(f"train.num_threads={threads}")
+    items += ["train.eval_at_end=false", *overrides]
+    return load_config(preset, items)
+
+
+def train_run(cfg, run_dir, progress: bool = True) -> dict:
+    """Train ``cfg`` into ``run_dir``; a run folder that already holds a checkpoint of the
+    same config is resumed (finished runs return at once)."""
+    from .engine.train import train
+    run_dir = Path(run_dir)
+    return train(cfg, run_dir, resume=(run_dir / "checkpoint").exists(), progress=progress)
+
+
+def report_metrics(report: dict, parameters: int | None = None) -> dict:
+    """The engine's evaluation report -> the metrics layout of :mod:`t2s.viz.plots`.
+
+    AP numbers are the VoD protocol's 3D AP R11 (the paper's), in percent, as reported.
+    """
+    m = {}
+    for reg in ("EAA", "DCA"):
+        x = report[reg]
+        m[reg] = {c: x[c]["3d_R11"] for c in ("Car", "Pedestrian", "Cyclist")}
+        m[reg].update(mAP=x["mAP_3d_R11"], mAOS=x["mAOS_R11"], mAP_R40=x["mAP_3d_R40"])
+    g = report.get("grounding") or {}
+    m["grounding"] = {k: v for k, v in g.items() if not isinstance(v, dict)}
+    cues = (report.get("breakdown") or {}).get("cues") or {}
+    m["by_cue"] = {CUE_GROUPS.get(k, k): {"mAP": v.get("EAA_mAP_3d_R11"),
+                                          "Acc@0.25": v.get("Acc@0.25"),
+                                          "Acc@0.5": v.get("Acc@0.5"), "prompts": v.get("prompts")}
+                   for k, v in cues.items()}
+    m["dropout"] = {}
+    for k, v in (report.get("dropout") or {}).items():
+        if k == "none":
+            continue
+        name = "w/o " + " w/o ".join(k.lstrip("-").split("-"))
+        m["dropout"][name] = {"EAA": {"mAP": v.get("EAA_mAP")}, "DCA": {"mAP": v.get("DCA_mAP")}}
+    fps = (report.get("timing") or {}).get("frames_per_s")
+    m["fps"] = fps
+    m["latency_ms"] = 1000.0 / fps if fps else None
+    m["frames"] = report.get("frames")
+    if parameters is not None:
+        m["parameters_M"] = parameters / 1e6
+    return m
+
+
+def evaluate_run(run_dir, split: str = "val", max_frames: int = 0, dropout: bool = False,
+                 progress: bool = False) -> tuple[dict, dict]:
+    """(engine report, metrics) of a run folder's checkpoint on ``split``; the report files
+    go to ``run_dir/eval``. ``dropout``: also evaluate with each sensor removed."""
+    from .engine.infer import evaluate_checkpoint
+    from .engine.checkpoint import load_checkpoint
+    run_dir = Path(run_dir)
+    report = evaluate_checkpoint(run_dir, split=split, drop_each=dropout,
+                                 out_dir=run_dir / "eval", max_frames=max_frames,
+                                 progress=progress)
+    n = sum(v.numel() for v in load_checkpoint(run_dir)["model"].values())
+    return report, report_metrics(report, parameters=n)
+
+
+def metrics_table(metrics: dict) -> str:
+    """The evaluation table of one run as Markdown (Table 3's columns)."""
+    lines = ["| region | Car | Pedestrian | Cyclist | mAP | mAOS |", "|---|---|---|---|---|---|"]
+    f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    for reg in ("EAA", "DCA"):
+        x = metrics[reg]
+        lines.append(f"| {reg} | {f(x['Car'])} | {f(x['Pedestrian'])} | {f(x['Cyclist'])} | "
+                     f"{f(x['mAP'])} | {f(x['mAOS'])} |")
+    g = {k: v for k, v in (metrics.get("grounding") or {}).items()
+         if k.startswith("Acc") or k == "mean_iou"}
+    if g:
+        lines += ["", "Grounding (top-1 box per prompt, %): " + ", ".join(
+            f"{k} {v:.2f}" for k, v in g.items() if isinstance(v, (int, float)))]
+    return "\n".join(lines) + "\n"
+
+
+def cached_tiny_model(root, sampler: str = "lrps", steps: int = 8, sensors: str = "C+L+R5",
+                      cache="runs/cache", progress: bool = False) -> Path:
+    """A small TSFormer trained for ``steps`` steps on ``root`` (tiny preset), kept in
+    ``cache`` so notebooks that only *look at* a model share one (trained on first use)."""
+    from .notebook_params import slug
+    root = resolve(root)
+    run = resolve(cache) / slug({"data": root.name, "sensors": sensors, "sampler": sampler,
+                                 "steps": steps})
+    cfg = train_config("tiny", root, threads=1, sensors=sensors, sampler=sampler,
+                       max_steps=steps)
+    train_run(cfg, run, progress=progress)
+    return run

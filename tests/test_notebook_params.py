@@ -32,6 +32,8 @@ def test_parse_declared_names_types_defaults_comments():
     ("import os\n", "only typed assignments"),
     ("k: int | None = None  # x\n", "papermill cannot read"),
     ("k: int = 1  # default = 1\n", "exactly one '='"),
+    ("notebook: str = 'x'  # clashes with Params.notebook\n", "reserved"),
+    ("items: int = 1  # clashes with dict.items\n", "reserved"),
 ])
 def test_parameters_cell_rejects_derived_values(bad, msg):
     with pytest.raises(ValueError, match=msg):

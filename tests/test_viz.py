@@ -131,6 +131,8 @@ def test_cue_gains_and_latency_plot():
     assert g == {"LiDAR only": 1.0, "radar only": -1.0}
     with pytest.raises(ValueError, match="no finished run"):
         plots.cue_gains(rows, {"sampler": "detr3d"}, {"sampler": "mafs"})
+    with pytest.raises(ValueError, match="2 finished runs"):
+        plots.cue_gains(rows, {"status": "ok"}, {"sampler": "mafs"})
     fig = plots.plot_accuracy_latency(rows)
     assert len(fig.axes[0].collections) == 2
 

@@ -319,7 +319,8 @@ def paper_table(results: dict, kind: str | None = None) -> tuple[list[str], list
     if kind == "sensors":
         head = ["Sensors", "Text Encoder", *CLASS_COLUMNS]
         body = [[r.get("sensors"), "No Text" if r.get("text_encoder") == "none"
-                 else str(r.get("text_encoder")).upper(), *[metric(r, c) for c in CLASS_COLUMNS]]
+                 else (str(r.get("text_encoder")).upper() or "(preset's)"),
+                 *[metric(r, c) for c in CLASS_COLUMNS]]
                 for r in rows]
     elif kind == "lrps_spma":
         head = ["LRPS", "SPMA", *REGION_COLUMNS]
@@ -416,8 +417,9 @@ def cue_gains(rows, full: dict, baseline: dict, metric="mAP") -> dict:
     def pick(sel):
         hits = [r for r in rows if r.get("status") == "ok"
                 and all(str(r.get(k)) == str(v) for k, v in sel.items())]
-        if not hits:
-            raise ValueError(f"no finished run with {sel}")
+        if len(hits) != 1:
+            raise ValueError(f"{'no' if not hits else len(hits)} finished run"
+                             f"{'s' if hits else ''} with {sel}: pick exactly one run")
         return hits[0]
     a, b = pick(full), pick(baseline)
     groups = sorted({k.split(".")[1] for k in a if k.startswith("by_cue.")},

@@ -1,0 +1,13 @@
+# The CI sweep run by notebooks/03_ablations.ipynb with its default parameters: two tiny runs
+# (sum fusion against SPMA), each also evaluated with every sensor removed, rendered as the
+# fusion table (Table 6 layout) and the dropout table. Checks the machinery, not the numbers.
+table: fusions
+base:
+  preset: tiny
+  data_root: runs/data/synth-ci
+  synthetic_frames: 30
+  max_steps: 4
+  threads: 1
+  dropout_eval: true
+grid:
+  fusion: [sum, spma]

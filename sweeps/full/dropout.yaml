@@ -1,0 +1,17 @@
+# Modality dropout at inference (paper Fig. stat_figures b): TSFormer against the MAFS + sum baseline, each evaluated with every sensor removed in turn.
+# Full size: the paper preset (80 epochs) on the real Talk2Sensors data; one GPU per run.
+#   python -m t2s sweep notebooks/02_train.ipynb --grid sweeps/full/dropout.yaml --out runs/sweeps/dropout-full
+# then render it with notebooks/03_ablations.ipynb (results_dir: runs/sweeps/dropout-full).
+table: dropout
+base:
+  preset: paper                    # the paper's model and schedule (GPU)
+  data_root: data/talk2sensors     # the real Talk2Sensors root (see README)
+  synthetic_frames: 0
+  text_encoder: clip               # needs the local CLIP weights file (model.text_options)
+  max_steps: 0
+  epochs: 80
+  threads: 0
+  dropout_eval: true
+runs:
+  - {sampler: lrps, fusion: spma}
+  - {sampler: mafs, fusion: sum}
