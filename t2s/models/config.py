@@ -175,7 +175,8 @@ class ModelConfig:
         if self.query_init == "heatmap":
             if not {"lidar", "radar"} & set(mods):
                 raise ValueError("model.query_init = 'heatmap' needs a BEV modality (lidar or "
-                                 f"radar) in model.sensors, got {self.sensors!r}")
+                                 f"radar) in model.sensors, got {self.sensors!r}; use "
+                                 "model.query_init=learned for a camera-only model")
             if len(self.heatmap_size) != 2 or min(self.heatmap_size) < 1 or \
                     self.heatmap_size[0] * self.heatmap_size[1] < self.num_queries:
                 raise ValueError(f"model.heatmap_size {self.heatmap_size} must hold at least "

@@ -62,7 +62,8 @@ class HeatmapQueryInit(nn.Module):
 
     def forward(self, feats: dict, text_global: torch.Tensor):
         maps = [F.interpolate(self.proj[m](feats[m][0]), size=self.size, mode="bilinear",
-                              align_corners=False) for m in self.bev_modalities if m in feats]
+                              align_corners=False, antialias=True)
+                for m in self.bev_modalities if m in feats]
         if not maps:
             raise ValueError("heatmap query init needs a present BEV modality (lidar or radar)")
         x = torch.stack(maps).mean(0)                                    # (B, C, H, W)
