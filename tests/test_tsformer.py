@@ -208,3 +208,43 @@ def test_paper_preset_forward_on_reduced_input():
         out = model(make_batch(b=1, h=64, w=96, n_lidar=3000, n_radar=100))
     check_output(out, cfg, b=1)
     assert time.perf_counter() - t0 < 60
+
+
+# -- heatmap query initialisation ------------------------------------------------------------
+def test_heatmap_peaks_give_reference_points_and_the_loss_prefers_the_target():
+    from t2s.models.tsformer import HeatmapQueryInit
+    pc = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
+    init = HeatmapQueryInit(8, ("lidar",), (8, 8), 2, pc, sigma=1.0)
+    fixed = torch.full((1, 1, 8, 8), -5.0)
+    fixed[0, 0, 2, 5] = 3.0          # strongest peak: row 2, column 5
+    fixed[0, 0, 2, 6] = 2.5          # its neighbour: suppressed by the 3 x 3 peak rule
+    fixed[0, 0, 6, 1] = 1.0          # second peak
+    init.head = torch.nn.Sequential(torch.nn.Identity())
+    init.head.forward = lambda x: fixed.expand(x.shape[0], -1, -1, -1)
+    content, ref, logit = init({"lidar": [torch.randn(1, 8, 16, 16)]}, torch.zeros(1, 8))
+    assert content.shape == (1, 2, 8)
+    assert ref[0, :, :2].tolist() == [[5.5 / 8, 2.5 / 8], [1.5 / 8, 6.5 / 8]]
+    # a referred box whose centre lies in cell (row 2, column 5): x = 5.5/8 of 51.2 m, ...
+    box = torch.tensor([[5.5 / 8 * 51.2, 2.5 / 8 * 51.2 - 25.6, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    targets = [{"boxes": box}]
+    good = torch.full((1, 1, 8, 8), -6.0)
+    good[0, 0, 2, 5] = 4.0
+    flat = torch.zeros((1, 1, 8, 8))
+    wrong = torch.full((1, 1, 8, 8), -6.0)
+    wrong[0, 0, 6, 1] = 4.0
+    lg, lf, lw = (init.loss(x, targets).item() for x in (good, flat, wrong))
+    assert lg < lf and lg < lw
+    assert init.loss(good, [{"boxes": torch.zeros(0, 7)}]).item() > 0   # no target: all negative
+
+
+def test_layouts_build_the_stated_stages():
+    from t2s.models.fusion import SPMA, SumFusion
+    from t2s.models.samplers import LRPS
+    per = build_model(tiny_cfg(layout="per_layer")).decoder
+    assert per.pre is None and all(isinstance(l.cross.sampler, LRPS) and l.cross.sampler.modulate
+                                   and isinstance(l.cross.fusion, SPMA) for l in per.layers)
+    once = build_model(tiny_cfg(layout="once")).decoder
+    assert isinstance(once.pre.sampler, LRPS) and once.pre.sampler.modulate
+    assert isinstance(once.pre.fusion, SPMA)
+    assert all(not l.cross.sampler.modulate and isinstance(l.cross.fusion, SumFusion)
+               for l in once.layers)
