@@ -294,3 +294,17 @@ def test_vectorised_protocol_equals_the_loop_reference(seed):
                     assert r[f"{metric}_R40"] == pytest.approx(ap_r40(prec), abs=1e-9)
                 checked += ap_r40(prec) > 0
     assert checked >= 10  # the random set exercises most cells with a non-zero AP
+
+
+def test_devkit_offset_turns_and_shifts_the_predictions_only_for_the_iou():
+    from t2s.eval.vod_protocol import FrameSet, _frame_pairs
+    g = lab(car(0, 10, 0))
+    d = lab(car(0, 10, 0, 0.9))
+    fs = FrameSet.from_labels([g], [d])
+    assert _frame_pairs(fs).iou["3d"][0] == pytest.approx(1.0)
+    p = _frame_pairs(fs, devkit_offset=0.01)
+    turned = camera_boxes_from_labels(d)
+    turned[:, 6] += 0.01
+    assert p.iou["3d"][0] == pytest.approx(iou_3d_camera(camera_boxes_from_labels(g), turned)[0, 0])
+    assert p.iou["2d"][0] == pytest.approx(iou_2d(g.bbox, d.bbox + 0.01)[0, 0])
+    assert p.iou["3d"][0] < 1.0

@@ -75,10 +75,6 @@ def in_corridor(loc) -> np.ndarray:
     return ~((loc[:, 0] < left) | (loc[:, 0] > right) | (loc[:, 2] > far))
 
 
-def _everywhere(loc) -> np.ndarray:
-    return np.ones(len(loc), dtype=bool)
-
-
 # region name -> inside(loc_cam (N, 3)) -> (N,) bool; outside ground truth and detections are ignored
 REGIONS: dict[str, Callable | None] = {"EAA": None, "DCA": in_corridor}
 
@@ -187,7 +183,6 @@ class _Pairs:
 
 def _frame_pairs(fs: FrameSet, devkit_offset: float = 0.0, chunk: int = 2_000_000) -> _Pairs:
     """All same-frame pairs and their 2D / BEV / 3D IoUs (vectorised over all frames)."""
-    ng_f = np.bincount(fs.gt_frame, minlength=fs.n_frames)  # (F,)
     nd_f = np.bincount(fs.dt_frame, minlength=fs.n_frames)
     d_start = np.concatenate([[0], np.cumsum(nd_f)[:-1]])  # (F,)
     per_gt = nd_f[fs.gt_frame]  # (NG,) pairs of each gt
@@ -195,7 +190,6 @@ def _frame_pairs(fs: FrameSet, devkit_offset: float = 0.0, chunk: int = 2_000_00
     gi = np.repeat(np.arange(len(fs.gt_frame)), per_gt)  # (P,)
     first = np.concatenate([[0], np.cumsum(per_gt)[:-1]])
     dj = d_start[fs.gt_frame[gi]] + (np.arange(total) - first[gi])
-    del ng_f
     keep_gi, keep_dj, parts = [], [], {"2d": [], "bev": [], "3d": []}
     for s in range(0, max(total, 1), chunk):
         g, d = gi[s:s + chunk], dj[s:s + chunk]
@@ -283,7 +277,6 @@ def _blocks(fs, pairs, iou, min_overlap, ig_gt, ig_dt) -> _Blocks | None:
     gi, dj, ov = pairs.gi[m], pairs.dj[m], iou[m]
     if len(gi) == 0:
         return None
-    f = fs.gt_frame[gi]
     # local (per frame) ranks of matchable gts and candidate detections, in index order
     ug = np.unique(gi)
     ud = np.unique(dj)
@@ -321,7 +314,6 @@ def _blocks(fs, pairs, iou, min_overlap, ig_gt, ig_dt) -> _Blocks | None:
     d_alpha[rd, d_loc] = fs.dt_alpha[ud]
     d_index[rd, d_loc] = ud
     active = (np.sort(ng)[::-1][None, :] > np.arange(Gm)[:, None]).sum(1)  # (Gm,)
-    del f
     return _Blocks(ov_b, cand, g_ig, g_alpha, d_ig, d_score, d_alpha, d_index, active)
 
 
