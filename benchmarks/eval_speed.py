@@ -126,6 +126,36 @@ print("JSON" + json.dumps({"cold_s": t1 - t0, "warm_s": t2 - t1, "result": res, 
 """
 
 
+IDENTICAL_DRIVER = r"""
+import json
+import numpy as np
+from vod.evaluation.rotate_iou_cpu import rotate_iou_eval
+out = []
+for ang in np.linspace(-np.pi, np.pi, 25):
+    b = np.array([[12.3, 20.1, 4.0, 1.8, ang]])
+    out.append(float(rotate_iou_eval(b, b, -1)[0, 0]))
+print("JSON" + json.dumps(out))
+"""
+
+
+def identical_check(python, path):
+    """The official BEV IoU of a box with itself at 25 angles in [-pi, pi], and ours."""
+    from t2s.eval.iou import bev_iou_camera
+    env = dict(os.environ)
+    if path:
+        env["PYTHONPATH"] = str(path) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run([python, "-c", IDENTICAL_DRIVER], capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"official devkit failed:\n{proc.stderr[-3000:]}")
+    off = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith("JSON")][-1][4:])
+    ours = [float(bev_iou_camera(b, b)[0, 0]) for b in
+            (np.array([[12.3, 1.0, 20.1, 4.0, 1.5, 1.8, a]]) for a in np.linspace(-np.pi, np.pi, 25))]
+    vals, counts = np.unique(np.round(off, 3), return_counts=True)
+    print("identical boxes, 25 angles in [-pi, pi]: official IoU values "
+          + ", ".join(f"{v:g} x{c}" for v, c in zip(vals, counts))
+          + f"; ours: min {min(ours):.15f} max {max(ours):.15f}")
+
+
 def run_official(python, path, gt_dir, pred_dir):
     env = dict(os.environ)
     if path:
@@ -147,7 +177,14 @@ def main(argv=None) -> int:
     ap.add_argument("--official-path", default=None)
     ap.add_argument("--devkit-offset", type=float, default=0.0)
     ap.add_argument("--repeat", type=int, default=3, help="timed runs of ours (best is reported)")
+    ap.add_argument("--identical-only", action="store_true",
+                    help="only compare the official IoU of identical boxes with ours")
     args = ap.parse_args(argv)
+    if args.identical_only:
+        if not args.official_python:
+            ap.error("--identical-only needs --official-python")
+        identical_check(args.official_python, args.official_path)
+        return 0
 
     tmp = tempfile.TemporaryDirectory() if args.keep is None else None
     root = Path(args.keep or tmp.name)
@@ -195,6 +232,7 @@ def main(argv=None) -> int:
                         continue  # not part of our output
                     worst = max(worst, abs(ours[r][c][k] - b))
         print(f"all values (R11 and R40, 3D/BEV/2D/AOS): max |ours - official| = {worst:.2e}")
+        identical_check(args.official_python, args.official_path)
     if tmp is not None:
         tmp.cleanup()
     return 0
