@@ -96,3 +96,18 @@ def make_tiny_root(root, n_train: int = 8, n_val: int = 4, seed: int = 0) -> Pat
     return root
 
 
+
+
+def synth_root(base: Path, frames: int = 16, seed: int = 0) -> Path:
+    """A small root written by ``python -m t2s synth`` (once per base folder): 16 frames at a
+    tenth of the image size, two frames a scene so that every split gets frames."""
+    import subprocess
+    import sys
+
+    out = Path(base) / f"synth_{frames}_{seed}"
+    if not (out / "lidar" / "ImageSets" / "val.txt").exists():
+        subprocess.run([sys.executable, "-m", "t2s", "synth", str(out), "--frames", str(frames),
+                        "--seed", str(seed), "--image-scale", "0.1", "--frames-per-scene", "2",
+                        "--workers", "1", "--quiet"], check=True,
+                       cwd=Path(__file__).resolve().parents[1])
+    return out

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from engine_root import make_tiny_root
+from engine_root import synth_root
 from t2s.config import load_config
 from t2s.engine.checkpoint import CheckpointError, load_checkpoint, load_model_state
 from t2s.engine.train import train
@@ -29,9 +29,9 @@ def no_eval(model, cfg, max_frames):
     return {}
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def root(tmp_path_factory):
-    return make_tiny_root(tmp_path_factory.mktemp("train_root"), n_train=6, n_val=2, seed=1)
+    return synth_root(tmp_path_factory.getbasetemp())
 
 
 def _args(root, *extra):
@@ -51,7 +51,7 @@ def _log(out):
 
 
 def test_sigkill_then_resume_gives_the_same_weights(root, tmp_path):
-    # 14 steps over 2.3 epochs (3 batches of 2 per epoch), random flips, checkpoints every 2
+    # 14 steps over 2.8 epochs (5 batches of 2 per epoch), random flips, checkpoints every 2
     over = _args(root, "train.max_steps=14", "train.ckpt_every=2", "data.flip_prob=0.5")
     ref = train(load_config("tiny", over), tmp_path / "ref", progress=False,
                 evaluate_fn=no_eval, keep_model=True)["model"]

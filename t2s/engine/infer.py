@@ -255,7 +255,9 @@ def _jsonable(obj):
 
 
 def _f(v) -> str:
-    return "-" if v is None else (f"{v:.2f}" if isinstance(v, (float, int)) else str(v))
+    if isinstance(v, bool) or v is None:
+        return "-" if v is None else str(v)
+    return str(v) if isinstance(v, int) else (f"{v:.2f}" if isinstance(v, float) else str(v))
 
 
 def report_markdown(r: dict) -> str:
@@ -275,9 +277,13 @@ def report_markdown(r: dict) -> str:
         f"{reg} {c} {_f(r[reg][c]['bev_R11'])}" for reg in ("EAA", "DCA")
         for c in ("Car", "Pedestrian", "Cyclist")), ""]
     g = r.get("grounding") or {}
-    lines += ["## Grounding (top-1 box per prompt)", "", "| | " + " | ".join(g) + " |",
-              "|---|" + "---|" * len(g), "| all | " + " | ".join(_f(v) if not isinstance(v, dict)
-                                                               else "(see JSON)" for v in g.values()) + " |", ""]
+    lines += [f"## Grounding (top-1 box per prompt, oriented 3D IoU, %; mode {g.get('mode', '-')})",
+              "", "| split | Acc@0.25 | Acc@0.5 | mean IoU | prompts |", "|---|---|---|---|---|"]
+    for split in ("Overall", "Unique", "Multiple"):
+        t = g.get(split) or {}
+        lines.append(f"| {split} | {_f(t.get('Acc@0.25'))} | {_f(t.get('Acc@0.5'))} | "
+                     f"{_f(t.get('mean_iou'))} | {t.get('n', '-')} |")
+    lines.append("")
     bd = r.get("breakdown") or {}
     for name, table in bd.items():
         if not isinstance(table, dict) or not table:
