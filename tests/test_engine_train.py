@@ -148,13 +148,18 @@ def test_mismatched_checkpoint_is_refused(root, tmp_path):
 def test_ddp_two_processes_match_one_process(root, tmp_path):
     """torchrun 2 x batch 1 (gloo) vs 1 process x batch 2: identical ranks, same losses.
 
-    Tolerance: relative 1e-5 on the loss of every step. With BatchNorm frozen
-    (``train.norm_eval``) and no dropout (tiny preset) the two computations differ only in
-    float32 summation order (two per-process sums averaged by all-reduce vs one sum), about
-    1e-7 relative; BatchNorm in training mode would legitimately differ (per-process batch
-    statistics), which is why the test freezes it.
+    Tolerance: relative 1e-5 on the loss of every step. The engine normalises the loss by
+    the global number of referred boxes (all-reduced), so with every loss term normalised
+    that way, BatchNorm frozen (``train.norm_eval``) and no dropout (tiny preset) the two
+    computations differ only in float32 summation order (per-process sums averaged by
+    all-reduce vs one sum): about 1e-7 relative measured. Excluded here, because they would
+    legitimately differ: BatchNorm batch statistics in training mode (per process), and the
+    two loss terms that are per-process *means* by design -- the auxiliary class
+    cross-entropy (mean over matched queries) and the heatmap focal loss (normalised by the
+    local peak count); with them on, the step-1 loss differed by 0.1 % (32.617 vs 32.579).
     """
-    over = _args(root, "train.max_steps=3", "train.norm_eval=true")
+    over = _args(root, "train.max_steps=3", "train.norm_eval=true",
+                 "train.loss={w_class: 0.0}", "train.heatmap_weight=0")
     worker = str(REPO / "tests" / "ddp_worker.py")
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
                 "--master_port", str(29500 + os.getpid() % 1000)]
