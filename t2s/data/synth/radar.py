@@ -18,6 +18,14 @@ Accumulated files (3 and 5 scans) add earlier scans: at scan -k (``k * scan_dt``
 earlier) objects and ego are moved back along their velocities, the scan is simulated there
 and brought into the current radar frame by the (slightly imperfect) ego odometry, as VoD's
 accumulated folders are.  Moving objects therefore leave trails behind their current box.
+
+Calibration (a choice, frozen once tuned): the per-class detection rates, the position noise,
+the odometry error and ``scan_dt`` were set once so that the mean radar points per referred
+Car / Pedestrian / Cyclist box for 1, 3 and 5 scans fall within a factor 1.5 of the paper's
+Table 2.  ``scan_dt`` = 0.15 s is longer than one period of VoD's ~13 Hz radar: with a single
+sensor period the simulated 3- and 5-scan counts of cars and cyclists grow almost linearly,
+while the real ones grow far less (Cyclist 9.3 -> 11.3 -> 14.8).  Changing these constants
+changes the benchmark; do not tune them to a model's results.
 """
 from __future__ import annotations
 
@@ -30,8 +38,8 @@ from .scene import Layout, Scene, snapshot
 
 # class -> (mean detections per scan at the reference range, mean RCS dBsm)
 RCS_CLASS = {
-    "Car": (18.0, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
-    "Pedestrian": (7.0, -3.0), "Cyclist": (16.0, 2.0), "bicycle": (1.6, -2.0),
+    "Car": (19.0, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
+    "Pedestrian": (8.0, -3.0), "Cyclist": (19.0, 2.0), "bicycle": (1.6, -2.0),
     "bicycle_rack": (3.0, 2.0), "moped_scooter": (4.0, 1.0), "motor": (5.0, 3.0),
     "human_depiction": (0.8, -8.0),
 }
@@ -39,7 +47,7 @@ RCS_CLASS = {
 
 @dataclass(frozen=True)
 class RadarConfig:
-    scan_dt: float = 0.1             # s between accumulated scans
+    scan_dt: float = 0.15            # s between accumulated scans (calibrated, see docstring)
     fov_deg: float = 60.0            # half azimuth field of view
     max_range: float = 100.0
     ref_range: float = 12.0          # m, where lambda equals the class value
@@ -51,7 +59,7 @@ class RadarConfig:
     elevation_noise_deg: float = 1.6
     velocity_noise: float = 0.08     # m/s
     odom_yaw_noise_deg: float = 0.2   # x sqrt(scan age): odometry error of old scans
-    odom_xy_noise: float = 0.05      # m x sqrt(scan age)
+    odom_xy_noise: float = 0.05     # m x sqrt(scan age)
 
 
 def _in_fov(points, origin, fwd, cfg):

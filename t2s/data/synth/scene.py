@@ -236,7 +236,7 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
             continue
         yc = 0.5 * (band[0] + band[1])
         x = x_lo + rng.uniform(0, 4)
-        fill = rng.uniform(0.35, 0.9)
+        fill = rng.uniform(0.25, 0.75)
         while x < x_hi:
             if rng.random() < fill:
                 cls = "Car" if rng.random() < 0.9 else ("truck" if rng.random() < 0.4 else "vehicle_other")
@@ -248,7 +248,7 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
     # moving traffic in the lanes
     for lane, yaw in (("ego_lane", 0.0), ("oncoming_lane", np.pi)):
         lo, hi = layout.band(lane)
-        n = rng.poisson(2.2 if lane == "oncoming_lane" else 1.4)
+        n = rng.poisson(3.0 if lane == "oncoming_lane" else 2.0)
         for _ in range(n):
             cls = "Car" if rng.random() < 0.85 else ("truck" if rng.random() < 0.5 else "motor")
             speed = rng.uniform(0.0, 2.0) if rng.random() < 0.15 else rng.uniform(4.0, 13.0)
@@ -269,7 +269,7 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
             lane = f"cycle_lane_{side}"
             n = rng.poisson(5.0)
         for _ in range(n):
-            speed = 0.0 if rng.random() < 0.12 else rng.uniform(2.5, 7.5)
+            speed = 0.0 if rng.random() < 0.12 else rng.uniform(3.5, 7.5)
             y = 0.5 * (band[0] + band[1]) + rng.normal(0, 0.2)
             i = add("Cyclist", rng.uniform(3.0, x_hi), y, yaw + rng.normal(0, 0.05),
                     _heading_velocity(yaw, speed), lane)
