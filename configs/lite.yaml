@@ -1,12 +1,13 @@
 # Sized for 2 CPU cores: the same code path as `paper`, scaled for optimisation steps per
 # minute (REFERENCE.md §9): ResNet-18 at a quarter of the width on a quarter-scale image,
-# coarse BEV (0.32 m LiDAR / 0.4 m radar pillars), 30 queries, 3 layers, 64 dims, the small
+# coarse BEV (0.32 m LiDAR / 0.4 m radar pillars), at most 20k LiDAR points, 30 queries, 3 layers, 64 dims, the small
 # trainable text encoder, and reference points from a text-conditioned BEV heatmap.
 base: paper
 data:
   image_scale: 0.25
   repeat: 1
   num_workers: 0
+  max_lidar_points: 20000   # random subsample of the in-range LiDAR points (train and eval)
 model:
   dim: 64
   num_heads: 4

@@ -71,6 +71,7 @@ class TrainConfig:
     num_threads: int = 0                # 0 = torch default
     log_every: int = 10                 # JSONL log line every N steps
     eval_every: int = 0                 # 0 = only at the end; else every N steps
+    eval_every_s: float = 0.0           # also evaluate every N seconds of training time (curves)
     ckpt_every: int = 0                 # 0 = only at the end; else every N steps
     eval_max_frames: int = 0            # 0 = whole val split in periodic evaluations
     eval_at_end: bool = True            # evaluate on data.val_split after the last step

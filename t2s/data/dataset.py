@@ -112,9 +112,11 @@ def _normalise(image_uint8: np.ndarray) -> torch.Tensor:
 class GroundingDataset(Dataset):
     """Frames of one split of a VoD-layout root -> sample dicts (see :func:`collate`).
 
-    ``train=True`` turns on the random flip (probability ``flip_prob``) and the LiDAR point
-    subsampling (``max_lidar_points``); range filtering applies in both modes when
-    ``range_filter``. Call :meth:`set_epoch` once per epoch (the engine does).
+    ``train=True`` turns on the random flip (probability ``flip_prob``). Range filtering
+    (``range_filter``) and the LiDAR subsampling to at most ``max_lidar_points`` (0 = all)
+    apply in both modes, so that training and evaluation see the same point density; in
+    evaluation the subsample is drawn from a generator seeded by the frame index alone.
+    Call :meth:`set_epoch` once per epoch (the engine does).
     """
 
     def __init__(self, root, split: str, sensors: str = "C+L+R5",
@@ -138,7 +140,7 @@ class GroundingDataset(Dataset):
         self.train = bool(train)
         self.flip_prob = float(flip_prob) if train else 0.0
         self.range_filter = bool(range_filter)
-        self.max_lidar_points = int(max_lidar_points) if train else 0
+        self.max_lidar_points = int(max_lidar_points)
         self.seed = int(seed)
         self.epoch = 0
 
@@ -149,6 +151,8 @@ class GroundingDataset(Dataset):
         return len(self.ids)
 
     def rng(self, index: int) -> np.random.Generator:
+        if not self.train:
+            return np.random.default_rng([int(index)])
         return np.random.default_rng([self.seed, self.epoch, int(index)])
 
     def __getitem__(self, index: int) -> dict:

@@ -30,6 +30,7 @@ VERSION = 1
 # keys that may differ between a checkpoint's config and the config resuming it
 RESUME_MAY_DIFFER = {
     "train.max_steps", "train.time_budget_s", "train.log_every", "train.eval_every",
+    "train.eval_every_s",
     "train.ckpt_every", "train.eval_max_frames", "train.eval_at_end", "train.num_threads",
     "train.device",
     "data.root", "data.num_workers", "eval.batch_size", "eval.drops", "eval.split",

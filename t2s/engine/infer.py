@@ -43,7 +43,8 @@ def _eval_dataset(cfg: Config, split: str):
     return GroundingDataset(cfg.data.root, split, sensors=cfg.model.sensors,
                             point_range=cfg.model.point_range,
                             image_scale=cfg.data.image_scale, train=False,
-                            range_filter=cfg.data.range_filter)
+                            range_filter=cfg.data.range_filter,
+                            max_lidar_points=cfg.data.max_lidar_points)
 
 
 @torch.no_grad()
@@ -69,7 +70,9 @@ def predict(model, dataset, cfg: Config, drop=(), max_frames: int = 0, device="c
     for start in chunks:
         frames = [dataset.root.frame(i, split=dataset.split) for i in ids[start:start + bs]]
         samples = [make_sample(f, dataset.modalities, dataset.point_range, dataset.image_scale,
-                               flip=False, range_filter=dataset.range_filter) for f in frames]
+                               flip=False, range_filter=dataset.range_filter,
+                               max_lidar_points=dataset.max_lidar_points,
+                               rng=dataset.rng(start + j)) for j, f in enumerate(frames)]
         batch = collate(samples)
         if device != "cpu":
             from .train import to_device

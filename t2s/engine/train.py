@@ -334,6 +334,8 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
     budget = tcfg.time_budget_s
     stop = step >= total or (budget > 0 and train_time >= budget)
     last = {}
+    next_eval_s = (math.floor(train_time / tcfg.eval_every_s) + 1) * tcfg.eval_every_s \
+        if tcfg.eval_every_s else math.inf
     while not stop:
         sampler.set_epoch(epoch)
         dataset.set_epoch(epoch)
@@ -379,8 +381,11 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
                 break
             if tcfg.ckpt_every and step % tcfg.ckpt_every == 0:
                 checkpoint(step, epoch + done_epoch, 0 if done_epoch else batch_in_epoch)
-            if tcfg.eval_every and step % tcfg.eval_every == 0:
+            if (tcfg.eval_every and step % tcfg.eval_every == 0) or \
+                    (tcfg.eval_every_s and train_time >= next_eval_s):
                 periodic_eval(step)
+                while tcfg.eval_every_s and next_eval_s <= train_time:
+                    next_eval_s += tcfg.eval_every_s
             if done_epoch:
                 break
             t_data = time.perf_counter()
