@@ -17,9 +17,10 @@ def add_arguments(p):
     p.add_argument("--out", default=None, help="output folder (default RUN_DIR/eval/<split>)")
     p.add_argument("--max-frames", type=int, default=0, help="evaluate the first N frames only")
     p.add_argument("--device", default="cpu", help="cpu | cuda")
-    p.add_argument("overrides", nargs="*", metavar="key=value",
-                   help="config overrides applied to the checkpoint's config, e.g. "
-                        "data.root=PATH eval.score_threshold=0.05 (model keys must match)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="key=value",
+                   help="config override applied to the checkpoint's config, repeatable, e.g. "
+                        "--set data.root=PATH --set eval.score_threshold=0.05 (model keys "
+                        "must keep the checkpoint's shapes)")
 
 
 def run(args) -> int:

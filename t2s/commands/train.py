@@ -10,7 +10,10 @@ def add_arguments(p):
     p.add_argument("--config", required=True,
                    help="preset name (paper | lite | tiny) or a YAML file, e.g. configs/lite.yaml")
     p.add_argument("overrides", nargs="*", metavar="key=value",
-                   help="dotted config overrides, e.g. train.lr=3e-4 model.sensors=L+R5")
+                   help="dotted config overrides, e.g. train.lr=3e-4 model.sensors=L+R5 "
+                        "(written together, after --config or at the end)")
+    p.add_argument("--set", dest="more_overrides", action="append", default=[],
+                   metavar="key=value", help="one more override (repeatable; anywhere)")
     p.add_argument("--out", required=True, help="run folder (config, log.jsonl, checkpoint)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out exactly from its checkpoint (give the same config and overrides, or --config RUN_DIR/config.yaml)")
@@ -26,7 +29,7 @@ def run(args) -> int:
     from ..errors import DataError
 
     try:
-        cfg = load_config(args.config, args.overrides)
+        cfg = load_config(args.config, list(args.overrides) + list(args.more_overrides))
         summary = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
     except (ConfigError, CheckpointError, DataError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -1,0 +1,207 @@
+"""Learning experiments of the engine issue: TSFormer-lite on the synthetic benchmark.
+
+Runs (``--runs``, default all), each ``python -m t2s train --config lite`` in its own process
+with the same seed, data and wall-time budget of *training* (evaluation time not counted):
+
+    tsformer   C+L+R5, LRPS + SPMA (the lite preset as it is)
+    mafs_sum   FUTR3D-style: sampler mafs, fusion sum (same backbones, decoder, heads)
+    text_free  text encoder none (the prompt cannot reach the model)
+    C, L, L+R5 sensor subsets (C uses learned queries: the heatmap needs a BEV modality)
+    C+L+R5     the sensor series' full set: the same configuration as ``tsformer``, so it is
+               trained once and recorded under both names (``"alias_of"`` says so)
+
+Each run evaluates on the val split every ``--eval-every-s`` seconds of training (the
+learning curve: val EAA mAP against training wall time) and at the end, then gets the full
+report (``python -m t2s evaluate ... --drop-each``: per-class AP, breakdown by required cue).
+
+Writes, atomically, after every run (so a partial sweep is readable):
+``benchmarks/results/learning.json`` = {"EAA_mAP": {run: val EAA mAP (3D R11, %)},
+"runs": {run: details, curve, cue breakdown}, "meta": {...}} and
+``benchmarks/results/learning_curves.png``.
+
+    .venv/bin/python benchmarks/learning.py --budget-s 1800            # the full experiment
+    .venv/bin/python benchmarks/learning.py --frames 60 --budget-s 30   # end-to-end smoke run
+
+The data root is generated with the benchmark generator at its frozen defaults
+(``python -m t2s synth ROOT --frames N --seed S``) unless ``--root`` names an existing one.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+RUNS = {
+    "tsformer": [],
+    "mafs_sum": ["model.sampler=mafs", "model.fusion=sum"],
+    "text_free": ["model.text_encoder=none"],
+    "C": ["model.sensors=C", "model.query_init=learned"],
+    "L": ["model.sensors=L"],
+    "L+R5": ["model.sensors=L+R5"],
+    "C+L+R5": None,  # alias of tsformer (identical configuration and seed)
+}
+ALIASES = {"C+L+R5": "tsformer"}
+
+
+def _log(path: Path) -> list:
+    if not path.exists():
+        return []
+    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+
+
+def ensure_root(args) -> Path:
+    if args.root:
+        root = Path(args.root)
+        if not (root / "lidar" / "ImageSets").is_dir():
+            sys.exit(f"error: {root}: not a generated root (no lidar/ImageSets)")
+        return root
+    root = REPO / "data" / f"learning_synth_{args.frames}_seed{args.seed}"
+    if not (root / "lidar" / "ImageSets" / "val.txt").exists():
+        cmd = [sys.executable, "-m", "t2s", "synth", str(root), "--frames", str(args.frames),
+               "--seed", str(args.seed)]
+        print("+", " ".join(cmd), flush=True)
+        subprocess.run(cmd, check=True, cwd=REPO)
+    return root
+
+
+def train_run(name, overrides, root, args, out: Path) -> dict:
+    run_dir = out / name
+    base = [f"data.root={root}", f"train.time_budget_s={args.budget_s}",
+            f"train.eval_every_s={args.eval_every_s}", "train.eval_every=0",
+            f"train.seed={args.seed}", f"train.num_threads={args.threads}",
+            f"train.eval_max_frames={args.eval_max_frames}", "train.ckpt_every=0",
+            *args.override]
+    cmd = [sys.executable, "-m", "t2s", "train", "--config", args.preset, "--out", str(run_dir),
+           "--no-progress", *(["--resume"] if (run_dir / "checkpoint").exists() else []),
+           *base, *overrides]
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "PYTHONPATH": str(REPO)}
+    print("+", " ".join(cmd), flush=True)
+    t0 = time.time()
+    subprocess.run(cmd, check=True, cwd=REPO, env=env)
+    train_wall = time.time() - t0
+    ev_cmd = [sys.executable, "-m", "t2s", "evaluate", str(run_dir / "checkpoint"), "--split",
+              "val", "--drop-each", "--out", str(run_dir / "eval_val")]
+    print("+", " ".join(ev_cmd), flush=True)
+    t1 = time.time()
+    subprocess.run(ev_cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
+    report = json.loads((run_dir / "eval_val" / "report.json").read_text())
+    log = _log(run_dir / "log.jsonl")
+    curve = [[r["train_time_s"], r["EAA_mAP"]] for r in log if r["event"] == "eval"
+             and "EAA_mAP" in r]
+    end = next((r for r in reversed(log) if r["event"] == "end"), {})
+    start = next((r for r in log if r["event"] == "start"), {})
+    return {
+        "EAA_mAP": report["EAA"]["mAP_3d_R11"], "EAA_mAP_R40": report["EAA"]["mAP_3d_R40"],
+        "DCA_mAP": report["DCA"]["mAP_3d_R11"], "EAA_mAOS": report["EAA"]["mAOS_R11"],
+        "EAA_per_class": {c: report["EAA"][c]["3d_R11"] for c in ("Car", "Pedestrian", "Cyclist")},
+        "Acc@0.25": report["grounding"]["Acc@0.25"], "Acc@0.5": report["grounding"]["Acc@0.5"],
+        "breakdown_cues": report["breakdown"].get("cues", {}),
+        "dropout": report["dropout"],
+        "curve": curve, "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
+        "parameters": start.get("parameters"), "val_frames": report["frames"],
+        "wall_s": {"train_process": round(train_wall, 1), "evaluate": round(time.time() - t1, 1)},
+        "overrides": base + overrides, "run_dir": str(run_dir.relative_to(REPO))
+        if run_dir.is_relative_to(REPO) else str(run_dir),
+    }
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for name, r in results["runs"].items():
+        if "alias_of" in r or not r.get("curve"):
+            continue
+        xs = [p[0] / 60 for p in r["curve"]]
+        ys = [p[1] for p in r["curve"]]
+        ax.plot(xs, ys, marker="o", ms=3, label=name)
+    ax.set_xlabel("training wall time (min, 2 CPU cores)")
+    ax.set_ylabel("val EAA mAP (3D, R11, %)")
+    ax.set_title("TSFormer-lite on the synthetic benchmark")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", nargs="*", default=list(RUNS), help=f"subset of {list(RUNS)}")
+    p.add_argument("--budget-s", type=float, default=1800.0,
+                   help="training wall-time budget per run in seconds (default 1800 = 30 min)")
+    p.add_argument("--eval-every-s", type=float, default=300.0,
+                   help="learning-curve point every N s of training (default 300)")
+    p.add_argument("--eval-max-frames", type=int, default=0,
+                   help="frames of val used by the curve points (0 = all; the final report "
+                        "always uses all)")
+    p.add_argument("--frames", type=int, default=600,
+                   help="frames to generate (600 -> about 150 val frames; default 600)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--root", default=None, help="use this generated root instead")
+    p.add_argument("--preset", default="lite")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--override", nargs="*", default=[], metavar="key=value",
+                   help="extra config overrides applied to every run")
+    p.add_argument("--out", default=str(REPO / "runs" / "learning"),
+                   help="run folders (default runs/learning, git-ignored)")
+    p.add_argument("--results", default=str(REPO / "benchmarks" / "results" / "learning.json"))
+    args = p.parse_args(argv)
+    unknown = [r for r in args.runs if r not in RUNS]
+    if unknown:
+        p.error(f"unknown runs {unknown}; choose from {list(RUNS)}")
+
+    from t2s.io import atomic_write_json
+
+    root = ensure_root(args)
+    out = Path(args.out)
+    res_path = Path(args.results)
+    results = json.loads(res_path.read_text()) if res_path.exists() else {}
+    results.setdefault("runs", {})
+    results["meta"] = {
+        "preset": args.preset, "budget_s": args.budget_s, "eval_every_s": args.eval_every_s,
+        "root": str(root), "frames": args.frames, "seed": args.seed, "threads": args.threads,
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.system()}",
+        "python": platform.python_version(),
+        "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) if argv is None else
+        " ".join(["learning.py", *argv]),
+    }
+    import torch
+    results["meta"]["torch"] = torch.__version__
+    if args.budget_s < 1800:
+        results["meta"]["note"] = (f"smoke run: {args.budget_s:g} s of training per run, far "
+                                   f"below the experiment's 30 min; these numbers only show "
+                                   f"that the pipeline runs end to end")
+    todo = [r for r in args.runs if r not in ALIASES] + \
+        [r for r in args.runs if r in ALIASES and ALIASES[r] not in args.runs]
+    for name in todo:
+        src = ALIASES.get(name, name)
+        r = train_run(src, RUNS[src], root, args, out)
+        results["runs"][src] = r
+        results["EAA_mAP"] = {k: v["EAA_mAP"] for k, v in results["runs"].items()}
+        atomic_write_json(res_path, results)
+        print(f"{src}: val EAA mAP {r['EAA_mAP']:.2f} after {r['steps']} steps "
+              f"({r['train_time_s']} s of training)", flush=True)
+    for name, src in ALIASES.items():
+        if name in args.runs and src in results["runs"]:
+            results["runs"][name] = {**results["runs"][src], "alias_of": src}
+    results["EAA_mAP"] = {k: v["EAA_mAP"] for k, v in results["runs"].items()}
+    atomic_write_json(res_path, results)
+    plot(results, res_path.with_name("learning_curves.png"))
+    print(json.dumps(results["EAA_mAP"], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
