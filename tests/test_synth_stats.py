@@ -23,11 +23,11 @@ def small_root(tmp_path_factory):
     return out
 
 
-def _counts_in_memory(spec):
+def _counts_in_memory(spec, indices=None):
     """Point counts per referred object, straight from the generator (no files)."""
     T = rig.radar_to_lidar()
     out = {"class": [], "LiDAR": [], "R1": [], "R3": [], "R5": []}
-    for i in range(spec.frames):
+    for i in (range(spec.frames) if indices is None else indices):
         d = generate_frame(spec, i, render_image=False)
         boxes = d["boxes_all"][d["referred"]]
         out["class"] += list(d["labels_all"].name[d["referred"]])
@@ -48,10 +48,12 @@ def _check_factor(table, min_objects):
 
 @pytest.mark.slow
 def test_table2_within_factor_of_the_paper():
-    """200 frames (20 scenes): a per-object mean over a few hundred objects.  (Means over the
-    ~100 objects of a 40-frame set scatter by up to ~1.7x between seeds: the count per object
-    spans three orders of magnitude with range and occlusion.)"""
-    counts = _counts_in_memory(SynthSpec(frames=200, seed=0))
+    """200 frames spread over 100 scenes (frames 2 and 7 of each): a per-object mean over a
+    few hundred objects.  (The count per object spans three orders of magnitude with range and
+    occlusion, and objects of one scene are alike, so means over the 4 scenes of 40
+    consecutive frames scatter by up to ~1.7x between seeds.)"""
+    spec = SynthSpec(frames=1000, seed=0)
+    counts = _counts_in_memory(spec, [s * 10 + k for s in range(100) for k in (2, 7)])
     _check_factor(table2(None, counts=counts), min_objects=50)
 
 

@@ -36,10 +36,10 @@ PAPER_CUE_MIX = {("lidar",): 0.317, ("lidar", "radar"): 0.207, ("camera", "lidar
                  ("camera", "lidar", "radar"): 0.029}
 # proposal weights used by the generator (tuned once so that the realised mix lands near the
 # paper's; combinations that fail in a scene fall through to the next draw)
-PROPOSAL = {("lidar",): 0.27, ("lidar", "radar"): 0.29, ("camera", "lidar"): 0.17,
-            ("camera", "lidar", "radar"): 0.07, ("camera",): 0.08, ("radar",): 0.07,
+PROPOSAL = {("lidar",): 0.2, ("lidar", "radar"): 0.22, ("camera", "lidar"): 0.2,
+            ("camera", "lidar", "radar"): 0.16, ("camera",): 0.08, ("radar",): 0.07,
             ("camera", "radar"): 0.05}
-CLASS_WEIGHTS = {"Car": 0.44, "Pedestrian": 0.27, "Cyclist": 0.21, "truck": 0.02,
+CLASS_WEIGHTS = {"Car": 0.38, "Pedestrian": 0.25, "Cyclist": 0.29, "truck": 0.02,
                  "bicycle": 0.03, "rider": 0.03}
 APPROACH = 0.5      # m/s of absolute radial speed for approaching / receding
 SIDE_Y = 1.75       # m: |y| above this is left / right, else ahead
@@ -230,7 +230,7 @@ def sample_meaning(rng, attrs: dict, desired: int, tries: int = 40):
 
 def desired_count(rng) -> int:
     """Target size of the referred set (mean about 2.4, like the real prompts)."""
-    return int(rng.choice([1, 2, 3, 4, 5, 6, 7], p=[0.22, 0.22, 0.18, 0.14, 0.11, 0.07, 0.06]))
+    return int(rng.choice([1, 2, 3, 4, 5, 6, 7], p=[0.15, 0.2, 0.19, 0.16, 0.13, 0.09, 0.08]))
 
 
 # ----- text -----------------------------------------------------------------------------------
@@ -260,7 +260,7 @@ _LEADS = ["Find", "Locate", "Please find", "Point out", "Show me", "Detect", "Ca
           "I am looking for", "Identify", "Please locate", "Mark", "Help me find", "Search for"]
 _TAILS = ["in front of our car", "in this scene", "ahead of us", "in the current frame",
           "around the ego vehicle", "in the view of the front camera", "on this street",
-          "as we drive along", "near the road we are on", "that you can see right now"]
+          "near the road we are on", "that you can see right now", "from where we are now"]
 
 
 def _num(v):
@@ -370,7 +370,7 @@ def realise(rng, meaning: dict, count: int) -> str:
         det = str(rng.choice(["the", "the one", "that"])) if rng.random() < 0.8 else "the only"
     if det == "the one":
         det, tail_np = "the", tail_np
-    target = int(np.clip(round(rng.gamma(6.0, 3.2)), 10, 40))
+    target = int(np.clip(round(rng.gamma(6.0, 2.9)), 10, 40))
     words = len(tail_np.split()) + 3
     tails = []
     pool = list(_TAILS)
@@ -391,11 +391,13 @@ def realise(rng, meaning: dict, count: int) -> str:
         return f"{q} {noun if not pre else np_} {verb} the {'ones' if plural else 'one'} " \
                f"{', '.join(post) if post else 'here'}{tail}{extra}?".replace("  ", " ")
     if form < 0.9:
-        there = "There are some" if plural else "There is a"
-        pron = "them" if plural else "it"
+        there = "There are some" if plural else ("There is an" if tail_np[0] in "aeiou" else "There is a")
         ask = str(rng.choice(["can you locate", "please mark", "find", "show me where"]))
-        s = f"{there} {tail_np}{tail}{extra}; {ask} {pron}" + (" are" if ask == "show me where" and plural else
-                                                          (" is" if ask == "show me where" else ""))
+        if ask == "show me where":
+            pron = "they are" if plural else "it is"
+        else:
+            pron = "them" if plural else "it"
+        s = f"{there} {tail_np}{tail}{extra}; {ask} {pron}"
         return s + "."
     what = "objects" if plural else "object"
     s = f"Look for {det} {tail_np}{tail}{extra} and return the {what} you find"

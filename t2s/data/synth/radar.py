@@ -7,7 +7,8 @@ of the LiDAR and 1.15 m lower, in the front bumper).  Per scan:
   ``lambda`` set by its class's radar cross-section (RCS) and falling with range (fewer
   resolution cells cover a far object).  Each detection is a random point of the object's
   shape; a ray from the radar to it must reach the object first (occlusion), and the
-  detection lies where that ray enters the object's surface;
+  detection lies where that ray enters the object's surface (for the open frames of bicycles
+  and cyclists: at the sampled point itself, as wheels and frame reflect all along them);
 * clutter: returns from the ground, facades and poles, plus a few ghost (multipath) points;
 * positions get range / azimuth / elevation noise (elevation is the radar's weak axis);
 * ``v_r`` is the radial component of the velocity relative to the ego and
@@ -38,11 +39,14 @@ from .scene import Layout, Scene, snapshot
 
 # class -> (mean detections per scan at the reference range, mean RCS dBsm)
 RCS_CLASS = {
-    "Car": (19.0, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
-    "Pedestrian": (8.0, -3.0), "Cyclist": (19.0, 2.0), "bicycle": (1.6, -2.0),
+    "Car": (18.5, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
+    "Pedestrian": (7.2, -3.0), "Cyclist": (17.5, 2.0), "bicycle": (1.6, -2.0),
     "bicycle_rack": (3.0, 2.0), "moped_scooter": (4.0, 1.0), "motor": (5.0, 3.0),
     "human_depiction": (0.8, -8.0),
 }
+
+
+SEE_THROUGH = ("Cyclist", "bicycle")
 
 
 @dataclass(frozen=True)
@@ -124,7 +128,12 @@ def _one_scan(scene: Scene, t: float, T_r2l, rng, cfg: RadarConfig):
     hit_owner = np.where(kind == R.KIND_PART, snap.part_owner[np.maximum(idx, 0)], -2)
     n_t = len(tgt)
     ok = (hit_owner[:n_t] == own) & np.isfinite(tt[:n_t])
-    xyz_list = [origin + dirs[:n_t][ok] * tt[:n_t][ok, None]]
+    surface = origin + dirs[:n_t] * np.where(np.isfinite(tt[:n_t]), tt[:n_t], 0.0)[:, None]
+    # open frames (bicycles): returns come from wheels and frame all along the object, not
+    # only from its first surface
+    open_frame = np.array([scene.objects[o].cls in SEE_THROUGH for o in own], dtype=bool)
+    det = np.where(open_frame[:, None], tgt, surface)
+    xyz_list = [det[ok]]
     own = own[ok]
     rcs_mean = np.array([RCS_CLASS[scene.objects[o].cls][1] for o in own]).reshape(-1)
     rcs_list = [rcs_mean + rng.normal(0, 4.0, len(own))]

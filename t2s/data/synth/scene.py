@@ -264,10 +264,10 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
             lo, hi = layout.band("ego_lane" if side == "right" else "oncoming_lane")
             band = (lo, lo + 1.0) if side == "right" else (hi - 1.0, hi)
             lane = "ego_lane" if side == "right" else "oncoming_lane"
-            n = rng.poisson(1.5)
+            n = rng.poisson(2.5)
         else:
             lane = f"cycle_lane_{side}"
-            n = rng.poisson(5.0)
+            n = rng.poisson(8.0)
         for _ in range(n):
             speed = 0.0 if rng.random() < 0.12 else rng.uniform(3.5, 7.5)
             y = 0.5 * (band[0] + band[1]) + rng.normal(0, 0.2)
