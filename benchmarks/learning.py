@@ -9,6 +9,8 @@ with the same seed, data and wall-time budget of *training* (evaluation time not
     C, L, L+R5 sensor subsets (C uses learned queries: the heatmap needs a BEV modality)
     C+L+R5     the sensor series' full set: the same configuration as ``tsformer``, so it is
                trained once and recorded under both names (``"alias_of"`` says so)
+    tsformer_learned  the paper's learned queries (+ global text) instead of the lite
+               preset's text-conditioned heatmap reference points: the query-init comparison
 
 Each run evaluates on the val split every ``--eval-every-s`` seconds of training (the
 learning curve: val EAA mAP against training wall time) and at the end, then gets the full
@@ -20,7 +22,7 @@ Writes, atomically, after every run (so a partial sweep is readable):
 ``benchmarks/results/learning_curves.png``.
 
     .venv/bin/python benchmarks/learning.py --budget-s 1800            # the full experiment
-    .venv/bin/python benchmarks/learning.py --frames 60 --budget-s 30   # end-to-end smoke run
+    .venv/bin/python benchmarks/learning.py --frames 60 --budget-s 30 --eval-every-s 10 --results benchmarks/results/learning_smoke.json
 
 The data root is generated with the benchmark generator at its frozen defaults
 (``python -m t2s synth ROOT --frames N --seed S``) unless ``--root`` names an existing one.
@@ -47,6 +49,7 @@ RUNS = {
     "L": ["model.sensors=L"],
     "L+R5": ["model.sensors=L+R5"],
     "C+L+R5": None,  # alias of tsformer (identical configuration and seed)
+    "tsformer_learned": ["model.query_init=learned"],  # the paper's query initialisation
 }
 ALIASES = {"C+L+R5": "tsformer"}
 
@@ -70,6 +73,12 @@ def ensure_root(args) -> Path:
         print("+", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, cwd=REPO)
     return root
+
+
+def _rel(path) -> str:
+    """Path relative to the repository when inside it (no machine paths in results)."""
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(path)
 
 
 def train_run(name, overrides, root, args, out: Path) -> dict:
@@ -108,8 +117,8 @@ def train_run(name, overrides, root, args, out: Path) -> dict:
         "curve": curve, "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
         "parameters": start.get("parameters"), "val_frames": report["frames"],
         "wall_s": {"train_process": round(train_wall, 1), "evaluate": round(time.time() - t1, 1)},
-        "overrides": base + overrides, "run_dir": str(run_dir.relative_to(REPO))
-        if run_dir.is_relative_to(REPO) else str(run_dir),
+        "overrides": [o.replace(str(root), _rel(root)) for o in base] + overrides,
+        "run_dir": _rel(run_dir),
     }
 
 
@@ -146,8 +155,9 @@ def main(argv=None) -> int:
     p.add_argument("--eval-max-frames", type=int, default=0,
                    help="frames of val used by the curve points (0 = all; the final report "
                         "always uses all)")
-    p.add_argument("--frames", type=int, default=600,
-                   help="frames to generate (600 -> about 150 val frames; default 600)")
+    p.add_argument("--frames", type=int, default=1000,
+                   help="frames to generate (scenes are dealt 59/15/26 %% to train/val/test: "
+                        "1000 -> 150 val frames; default 1000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", default=None, help="use this generated root instead")
     p.add_argument("--preset", default="lite")
@@ -171,7 +181,7 @@ def main(argv=None) -> int:
     results.setdefault("runs", {})
     results["meta"] = {
         "preset": args.preset, "budget_s": args.budget_s, "eval_every_s": args.eval_every_s,
-        "root": str(root), "frames": args.frames, "seed": args.seed, "threads": args.threads,
+        "root": _rel(root), "frames": args.frames, "seed": args.seed, "threads": args.threads,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.system()}",
         "python": platform.python_version(),
         "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) if argv is None else
