@@ -284,5 +284,11 @@ def cached_tiny_model(root, sampler: str = "lrps", steps: int = 8, sensors: str 
                                  "steps": steps})
     cfg = train_config("tiny", root, threads=1, sensors=sensors, sampler=sampler,
                        max_steps=steps)
-    train_run(cfg, run, progress=progress)
+    from .engine.checkpoint import CheckpointError
+    try:
+        train_run(cfg, run, progress=progress)
+    except CheckpointError:       # cached with an older config (e.g. the preset changed)
+        import shutil
+        shutil.rmtree(run)
+        train_run(cfg, run, progress=progress)
     return run

@@ -69,16 +69,21 @@ class Explorer:
                 res["message"] = str(e)
             else:
                 batch = frame_batch(frame, cfg)
-                out, dets = predict(model, cfg, batch, drop)
-                d = dets[0]
-                res["detections"] = {k: (v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v))
-                                     for k, v in d.items()}
-                g = out["extras"].get("gates")
-                if g is not None:
-                    res["gates"] = {m: float(g[0, j]) for j, m in enumerate(model.modalities)}
-                res["sampling"] = self._sampling(out, cfg)
-                res["message"] = (f"{checkpoint}: {len(res['detections']['boxes'])} boxes kept"
-                                  + (f", dropped {'+'.join(drop)}" if drop else ""))
+                try:
+                    out, dets = predict(model, cfg, batch, drop)
+                except ValueError as e:   # e.g. heatmap queries without a BEV sensor
+                    res["message"] = f"{checkpoint} cannot run on {sensors}: {e}"
+                    out = None
+        if out is not None:
+            d = dets[0]
+            res["detections"] = {k: (v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v))
+                                 for k, v in d.items()}
+            g = out["extras"].get("gates")
+            if g is not None:
+                res["gates"] = {m: float(g[0, j]) for j, m in enumerate(model.modalities)}
+            res["sampling"] = self._sampling(out, cfg)
+            res["message"] = (f"{checkpoint}: {len(res['detections']['boxes'])} boxes kept"
+                              + (f", dropped {'+'.join(drop)}" if drop else ""))
         pred = res["detections"]["boxes"][: self.top_k] if res["detections"] is not None else None
         res["figure"] = self._figure_2d(frame, mods, pred)
         res["figure_3d"] = to_plotly(frame_geometries(frame, mods, pred),
@@ -156,11 +161,18 @@ class Explorer:
 
 
 def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
-                   display_figures: bool = True):
+                   display_figures: bool = True, show_3d: bool = False):
     """An ``ipywidgets.interactive`` over :meth:`Explorer.view`.
 
     Children: frame (Dropdown), prompt (Text, empty = the frame's own), checkpoint
-    (Dropdown), sensors (Dropdown). ``.result`` holds the last :meth:`Explorer.view` dict.
+    (Dropdown), sensors (Dropdown), 3D view (Checkbox). ``.result`` holds the last
+    :meth:`Explorer.view` dict (its ``figure_3d`` is always built).
+
+    The 3D view is off by default, and the result dict is not auto-displayed: a plotly
+    figure (or the dict's long repr) displayed inside the interactive's Output widget
+    leaves nbclient (papermill / nbval, i.e. headless runs) waiting for an execute reply
+    that never comes (seen with ipykernel 7, ipywidgets 8.1). Tick the box in JupyterLab,
+    or show ``result["figure_3d"]`` in a cell of its own (notebooks/05_explorer does).
     """
     import ipywidgets as w
 
@@ -168,13 +180,16 @@ def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
     if not frame_ids:
         raise ValueError("the explorer needs at least one frame id")
 
-    def show(frame, prompt, checkpoint, sensors):
+    def show(frame, prompt, checkpoint, sensors, view_3d):
         res = explorer.view(frame, prompt, checkpoint, sensors)
         if display_figures:
             from IPython.display import display
+
+            from .scene3d import display_plotly
             print(f"frame {frame}: {res['prompt']!r}  {res['message']}")
             display(res["figure"])
-            display(res["figure_3d"])
+            if view_3d:
+                display_plotly(res["figure_3d"])
             if res["figure_model"] is not None:
                 display(res["figure_model"])
         plt = _plt()
@@ -183,12 +198,14 @@ def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
                 plt.close(res[key])
         return res
 
+    # auto_display off: the result dict is for callers (and tests), not for the Output widget
     return w.interactive(
-        show,
+        show, {"auto_display": False},
         frame=w.Dropdown(options=frame_ids, value=frame_ids[0], description="frame"),
         prompt=w.Text(value="", placeholder="type a new prompt (empty: the frame's own)",
                       description="prompt", continuous_update=False),
         checkpoint=w.Dropdown(options=[NO_MODEL, *explorer.checkpoints], description="model",
                               value=next(iter(explorer.checkpoints), NO_MODEL)),
         sensors=w.Dropdown(options=list(sensor_sets), value=sensor_sets[0],
-                           description="sensors"))
+                           description="sensors"),
+        view_3d=w.Checkbox(value=show_3d, description="3D view"))

@@ -133,9 +133,15 @@ def plot_bev_responses(resp: dict, boxes=None, bev_range=BEV_RANGE, title=None):
         ax.set_title(f"{MOD_LABELS.get(name, name)} (max {h.max():.2f})", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03)
     if title:
-        fig.suptitle(title, fontsize=9)
+        fig.suptitle(_wrap(title, fig), fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def _wrap(title: str, fig) -> str:
+    import textwrap
+    width = max(40, int(fig.get_figwidth() * 14))
+    return "\n".join(textwrap.wrap(title, width))
 
 
 def top_queries(outputs, index: int = 0, k: int = 1) -> np.ndarray:
@@ -178,7 +184,7 @@ def plot_sampling(panels: dict, boxes=None, lidar=None, bev_range=BEV_RANGE, tit
         _bev_axes(ax, bev_range)
         ax.set_title(f"{name}: {len(xy)} sampling points", fontsize=9)
     if title:
-        fig.suptitle(title, fontsize=9)
+        fig.suptitle(_wrap(title, fig), fontsize=9)
     fig.tight_layout()
     return fig
 

@@ -128,3 +128,38 @@ def to_plotly(geoms: dict, title: str = "", point_size: float = 1.5):
                       scene=dict(aspectmode="data", xaxis_title="x (m)", yaxis_title="y (m)",
                                  zaxis_title="z (m)"))
     return fig
+
+
+def _plain(obj):
+    """numpy arrays -> lists (NaN -> None), recursively."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind == "f":
+            return [None if not np.isfinite(v) else float(v) for v in obj.ravel()] \
+                if obj.ndim == 1 else [_plain(r) for r in obj]
+        return _plain(obj.tolist())
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def plotly_bundle(fig) -> dict:
+    """A plotly figure as a display bundle with plain JSON lists.
+
+    Why: inside an ipywidgets Output (the explorer's ``interactive``), displaying a plotly
+    figure whose arrays plotly sends binary-encoded (``bdata``) leaves nbclient (papermill,
+    nbval) waiting for an execute reply that never comes; plain lists display fine.
+    """
+    d = fig.to_dict()
+    return {"application/vnd.plotly.v1+json": {"data": _plain(d["data"]),
+                                               "layout": _plain(d.get("layout", {})),
+                                               "config": {}},
+            "text/plain": f"<3D view: {len(d['data'])} traces>"}
+
+
+def display_plotly(fig) -> None:
+    from IPython.display import display
+    display(plotly_bundle(fig), raw=True)
