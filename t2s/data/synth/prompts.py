@@ -398,7 +398,7 @@ def realise(rng, meaning: dict, count: int) -> str:
         else:
             pron = "them" if plural else "it"
         s = f"{there} {tail_np}{tail}{extra}; {ask} {pron}"
-        return s + "."
+        return s + ("?" if ask == "can you locate" else ".")
     what = "objects" if plural else "object"
     s = f"Look for {det} {tail_np}{tail}{extra} and return the {what} you find"
     return s + "."

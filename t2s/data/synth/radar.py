@@ -40,7 +40,7 @@ from .scene import Layout, Scene, snapshot
 # class -> (mean detections per scan at the reference range, mean RCS dBsm)
 RCS_CLASS = {
     "Car": (18.5, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
-    "Pedestrian": (7.2, -3.0), "Cyclist": (17.5, 2.0), "bicycle": (1.6, -2.0),
+    "Pedestrian": (7.6, -3.0), "Cyclist": (17.5, 2.0), "bicycle": (1.6, -2.0),
     "bicycle_rack": (3.0, 2.0), "moped_scooter": (4.0, 1.0), "motor": (5.0, 3.0),
     "human_depiction": (0.8, -8.0),
 }
