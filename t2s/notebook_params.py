@@ -251,22 +251,30 @@ def _is_parameters_source(source: str) -> bool:
 def load(namespace: dict, notebook: str, declared: Declared | None = None) -> Params:
     """Validate this notebook's parameters; call as ``P = load(globals(), "02_train")``.
 
-    Finds the parameters cell and papermill's injected cell in the IPython input history
-    (``In``) of ``namespace``, or takes ``declared`` when given (plain Python use).
-    Returns :class:`Params` with ``.run_dir`` set (see :func:`run_dir`), the folder created.
+    The declarations come from, in this order: ``declared`` when given; the kernel's input
+    history (``In``: the last executed cell made only of typed assignments, i.e. what this
+    kernel really ran); the saved notebook ``notebooks/<notebook>.ipynb`` (kernels that keep
+    no history, e.g. nbval's). Names papermill injected (its cell starting with
+    ``# Parameters`` in the history) must be declared. Returns :class:`Params` with
+    ``.run_dir`` set (see :func:`run_dir`) and created.
     """
     injected: dict = {}
+    history = list(namespace.get("In", []) or [])
     if declared is None:
-        history = list(namespace.get("In", []) or [])
         idx = [i for i, s in enumerate(history) if _is_parameters_source(s)]
-        if not idx:
-            raise RuntimeError("no parameters cell found in this kernel's history: run the "
-                               "cell tagged 'parameters' first (or pass declared=)")
-        last = idx[-1]
-        declared = parse_parameters_source(history[last])
-        for s in history[last + 1:]:
-            if s.lstrip().startswith(INJECTED_HEADER):
-                injected.update(_injected_from_source(s))
+        if idx:
+            declared = parse_parameters_source(history[idx[-1]])
+            history = history[idx[-1] + 1:]
+        else:
+            path = repo_root() / "notebooks" / f"{notebook}.ipynb"
+            if not path.exists():
+                raise RuntimeError(f"no parameters cell in this kernel's history and no "
+                                   f"{path}: run the cell tagged 'parameters' first (or pass "
+                                   f"declared=)")
+            declared = declared_parameters(path)
+    for s in history:
+        if s.lstrip().startswith(INJECTED_HEADER):
+            injected.update(_injected_from_source(s))
     params = validate(declared, {k: namespace[k] for k in declared if k in namespace}, injected)
     params.notebook = notebook
     params.run_dir = run_dir(params, notebook)

@@ -70,6 +70,20 @@ def test_load_reads_the_kernel_history_like_papermill_leaves_it(tmp_path):
         nbp.load(ns, "02_train")
 
 
+def test_load_without_history_reads_the_saved_notebook(tmp_path, monkeypatch):
+    """nbval's kernel keeps no input history: declarations come from notebooks/<name>.ipynb."""
+    (tmp_path / "notebooks").mkdir()
+    write_toy_notebook(tmp_path / "notebooks" / "toy.ipynb")
+    monkeypatch.setattr(nbp, "repo_root", lambda: tmp_path)
+    p = nbp.load({"x": 3, "scale": 2.0, "fail": False, "out_dir": ""}, "toy")
+    assert p.x == 3 and p.changed() == {"x": 3}
+    assert p.run_dir == tmp_path / "runs" / "toy" / "x=3" and p.run_dir.is_dir()
+    with pytest.raises(TypeError, match="'scale' must be float"):
+        nbp.load({"scale": "big"}, "toy")
+    with pytest.raises(RuntimeError, match="no parameters cell"):
+        nbp.load({}, "no_such_notebook")
+
+
 def test_run_dir_named_by_changed_parameters(tmp_path):
     d = nbp.parse_parameters_source(SRC + 'runs_root: str = "runs"  # where runs go\n')
     p = nbp.validate(d, {"epochs": 4, "sensors": "C+L", "runs_root": str(tmp_path)})
