@@ -25,6 +25,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frames", metavar="FILE", default=None,
                         help="evaluate only the frame ids listed in FILE (e.g. ImageSets/val.txt); "
                              "default: every ground-truth file")
+    parser.add_argument("--min-height", type=float, default=40.0,
+                        help="2D height rule in pixels of the label images (VoD: 40; a root "
+                             "shrunk by s, such as our synthetic benchmark at --image-scale s, "
+                             "keeps the same objects with 40*s)")
     parser.add_argument("--devkit-offset", type=float, default=0.0,
                         help="add this to the predictions' yaw and 2D box before the IoU, to "
                              "reproduce the vod-tudelft 1.0.3 package (its debug offset is 0.01)")
@@ -67,7 +71,7 @@ def run(args) -> int:
     except DataError as e:
         print(f"error: {e}")
         return 2
-    res = evaluate_vod(gts, preds, devkit_offset=args.devkit_offset)
+    res = evaluate_vod(gts, preds, devkit_offset=args.devkit_offset, min_height=args.min_height)
     print(f"{len(ids)} frames, {sum(map(len, gts))} ground-truth and {sum(map(len, preds))} "
           f"predicted boxes" + (f" ({len(missing)} frames without predictions)" if missing else ""))
     print(format_table(res))

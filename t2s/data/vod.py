@@ -182,6 +182,22 @@ class VoDRoot:
             for i in ids:
                 self._split_of.setdefault(i, name)
 
+    @property
+    def pixel_scale(self) -> float:
+        """Size of this root's images relative to VoD's 1936 x 1216 camera (1.0 for real data).
+
+        Our synthetic benchmark records its ``--image-scale`` in ``ROOT/synth.json``; label 2D
+        boxes are in the shrunk image's pixels, so the VoD 40 px height rule becomes
+        ``40 * pixel_scale`` there (``t2s.eval.vod_protocol.evaluate_vod(min_height=...)``).
+        """
+        meta = self.root / "synth.json"
+        if meta.is_file():
+            scale = _read_json(meta).get("image_scale", 1.0)
+            if not isinstance(scale, (int, float)) or not 0 < scale <= 1:
+                raise DataError(f"{meta}: image_scale must be a number in (0, 1], got {scale!r}")
+            return float(scale)
+        return 1.0
+
     # ----------------------------------------------------------------- index
     def _read_splits(self) -> dict:
         sets_dir = next((d for d in [self.lidar_dir / "ImageSets"]

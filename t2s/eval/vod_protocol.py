@@ -220,18 +220,18 @@ def _ratio(num, den):
     return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
 
 
-def _ignore_flags(fs: FrameSet, cls: str, inside: Callable | None):
+def _ignore_flags(fs: FrameSet, cls: str, inside: Callable | None, min_height: float = MIN_HEIGHT):
     """Official ``clean_data`` for one class and region -> (ig_gt (NG,), ig_dt (ND,), n_valid_gt)."""
     c = cls.lower()
     gt_h = fs.gt_bbox[:, 3] - fs.gt_bbox[:, 1]
     valid = np.where(fs.gt_name == c, 1, np.where(fs.gt_name == NEIGHBOURS.get(c, "\0"), 0, -1))
-    ignore = (fs.gt_occluded > MAX_OCCLUSION) | (gt_h <= MIN_HEIGHT)
+    ignore = (fs.gt_occluded > MAX_OCCLUSION) | (gt_h <= min_height)
     if inside is not None:
         ignore |= ~inside(fs.gt_box[:, :3])
     ig_gt = np.where((valid == 1) & ~ignore, 0, np.where((valid == 0) | (ignore & (valid == 1)), 1, -1))
     dt_h = np.abs(fs.dt_bbox[:, 3] - fs.dt_bbox[:, 1])
     outside = ~inside(fs.dt_box[:, :3]) if inside is not None else np.zeros(len(dt_h), bool)
-    ig_dt = np.where(dt_h < MIN_HEIGHT, 1, np.where(outside, 1, np.where(fs.dt_name == c, 0, -1)))
+    ig_dt = np.where(dt_h < min_height, 1, np.where(outside, 1, np.where(fs.dt_name == c, 0, -1)))
     return ig_gt.astype(np.int8), ig_dt.astype(np.int8), int((ig_gt == 0).sum())
 
 
@@ -377,9 +377,10 @@ def _curve_stats(b: _Blocks | None, thresholds, compute_aos: bool):
 
 
 def class_curves(fs: FrameSet, pairs: _Pairs, cls: str, metric: str, min_overlap: float,
-                 inside: Callable | None, compute_aos: bool = False, dc_hit=None) -> dict:
+                 inside: Callable | None, compute_aos: bool = False, dc_hit=None,
+                 min_height: float = MIN_HEIGHT) -> dict:
     """Precision (41,) (monotone) and, for the 2D metric, AOS (41,) of one class."""
-    ig_gt, ig_dt, n_valid = _ignore_flags(fs, cls, inside)
+    ig_gt, ig_dt, n_valid = _ignore_flags(fs, cls, inside, min_height)
     b = _blocks(fs, pairs, pairs.iou[metric], min_overlap, ig_gt, ig_dt)
     scores = _tp_scores(b) if b is not None else np.zeros(0)
     thr = kitti_thresholds(scores, n_valid)
@@ -430,7 +431,7 @@ def evaluate_vod(gt: Sequence[Labels] | FrameSet, dt: Sequence[Labels] | None = 
                  classes: Sequence[str] = CLASSES,
                  regions: Mapping[str, Callable | None] | Sequence[str] = ("EAA", "DCA"),
                  min_overlaps: Mapping = MIN_OVERLAPS, devkit_offset: float = 0.0,
-                 return_curves: bool = False) -> dict:
+                 return_curves: bool = False, min_height: float = MIN_HEIGHT) -> dict:
     """The VoD protocol on per-frame ground truth and detections (percentages).
 
     ``gt`` and ``dt`` are equally long lists of :class:`~t2s.data.kitti.Labels` (camera-frame
@@ -440,6 +441,10 @@ def evaluate_vod(gt: Sequence[Labels] | FrameSet, dt: Sequence[Labels] | None = 
     ``{region: {cls: {"3d_R11", "3d_R40", "bev_R11", "bev_R40", "2d_R11", "aos_R11",
     "aos_R40"}, "mAP_3d_R11", "mAP_3d_R40", "mAOS_R11", "mAOS_R40"}}``; with
     ``return_curves`` each class also gets ``"curves"`` (the 41-point precision curves).
+    ``min_height`` is the 2D-height rule in pixels of the label files' images (40 for VoD's
+    full-resolution 1936 x 1216 images); a root whose images and calibration were shrunk by a
+    factor ``s`` (our synthetic benchmark's ``--image-scale``) keeps the same objects with
+    ``40 * s`` (:func:`t2s.data.vod.VoDRoot.pixel_scale`).
     """
     fs = gt if isinstance(gt, FrameSet) else FrameSet.from_labels(gt, dt)
     if not isinstance(regions, Mapping):
@@ -462,7 +467,8 @@ def evaluate_vod(gt: Sequence[Labels] | FrameSet, dt: Sequence[Labels] | None = 
             for metric in ("3d", "bev", "2d"):
                 cv = class_curves(fs, pairs, c, metric, min_overlaps[metric][c], inside,
                                   compute_aos=(metric == "2d"),
-                                  dc_hit=dc.get(c) if metric == "2d" else None)
+                                  dc_hit=dc.get(c) if metric == "2d" else None,
+                                  min_height=min_height)
                 curves[metric] = cv
                 if metric == "2d":
                     r["2d_R11"] = ap_r11(cv["precision"])
