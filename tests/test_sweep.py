@@ -98,3 +98,21 @@ def test_shipped_grids_match_their_notebooks():
         if nb.exists():
             sweep.check_runs(grid.expand(), nb)
         assert grid.table, f"{g}: says which paper table it regenerates"
+
+
+def test_sweep_command_line(tmp_path):
+    """``python -m t2s sweep``: exit 1 naming the failed run; --collect-only rebuilds tables."""
+    import subprocess
+    import sys
+    nb = tmp_path / "toy.ipynb"
+    write_toy_notebook(nb)
+    grid = _grid(tmp_path, {"grid": {"fail": [False, True]}})
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "t2s", "sweep", str(nb), "--grid", str(grid), "--out", str(out)]
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=repo_root(), timeout=300)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "1 run(s) not ok: fail=True" in p.stdout
+    (out / "results.csv").unlink()
+    p = subprocess.run(cmd + ["--collect-only"], capture_output=True, text=True,
+                       cwd=repo_root(), timeout=120)
+    assert p.returncode == 1 and (out / "results.csv").exists()
