@@ -175,5 +175,5 @@ def format_stats(st: dict) -> str:
                  f"{st['referred_objects']} in all:")
     for k, v in st["objects_per_class"].items():
         lines.append(f"  {k:<16} {v}")
-    lines.append(format_table2(st["table2"]))
+    lines.append(format_table2(st["table2"], PAPER_TABLE2))
     return "\n".join(lines)
