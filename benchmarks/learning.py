@@ -190,7 +190,7 @@ def main(argv=None) -> int:
     import torch
     results["meta"]["torch"] = torch.__version__
     if args.budget_s < 1800:
-        results["meta"]["note"] = (f"smoke run: {args.budget_s:g} s of training per run, far "
+        results["meta"]["note"] = (f"short run: {args.budget_s:g} s of training per run, far "
                                    f"below the experiment's 30 min; these numbers only show "
                                    f"that the pipeline runs end to end")
     todo = [r for r in args.runs if r not in ALIASES] + \
@@ -208,7 +208,7 @@ def main(argv=None) -> int:
             results["runs"][name] = {**results["runs"][src], "alias_of": src}
     results["EAA_mAP"] = {k: v["EAA_mAP"] for k, v in results["runs"].items()}
     atomic_write_json(res_path, results)
-    plot(results, res_path.with_name("learning_curves.png"))
+    plot(results, res_path.with_name(res_path.stem + "_curves.png"))
     print(json.dumps(results["EAA_mAP"], indent=2))
     return 0
 

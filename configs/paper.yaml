@@ -2,7 +2,7 @@
 # AdamW lr = wd = 1e-4, 80 epochs, batch 2 per GPU (the paper used 4 GPUs: global batch 8),
 # gradient clipping at norm 35, RepeatDataset x2, random flip + range filtering,
 # 900 queries, 6 decoder layers, 256 dims, ResNet-101 FPN, CLIP ViT-B/32 text, C+L+R5.
-# CLIP weights come from a local file: model.text_options={pretrained: PATH} (see t2s.models.text).
+# CLIP weights come from a local file: model.text_options={clip_checkpoint: PATH} (t2s.models.text).
 data:
   root: data/synth
   train_split: train
