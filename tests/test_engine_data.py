@@ -165,3 +165,14 @@ def test_collate_builds_the_documented_batch(root):
     lidar_only = collate([GroundingDataset(root, "val", sensors="L")[0]])
     assert lidar_only["images"] is None and lidar_only["radar"] is None
     assert lidar_only["image_hw"] == (80, 128)
+
+
+def test_lidar_only_sample_needs_no_image(tmp_path):
+    root = make_tiny_root(tmp_path / "r", n_train=2, n_val=1, seed=0)
+    for p in (root / "lidar" / "training" / "image_2").glob("*.png"):
+        p.unlink()
+    s = GroundingDataset(root, "train", sensors="L", train=True, flip_prob=1.0)[0]
+    assert s["image"] is None and s["radar"] is None and s["flipped"]
+    assert s["image_hw"] == (0, 0) and len(s["lidar"]) > 0
+    with pytest.raises(Exception, match="no image_2"):
+        GroundingDataset(root, "train", sensors="C+L")[0]

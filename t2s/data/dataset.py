@@ -180,8 +180,8 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
         image = _normalise(frame.image)
         image, sx, sy = resize_image(image, image_scale)
         lidar2img = scale_lidar2img(lidar2img, sx, sy)
-    else:
-        W, H = frame.image_size
+    else:  # no camera: lidar2img kept consistent anyway (size (0, 0) when no image exists)
+        W, H = frame.image_size if frame.image_size is not None else (0, 0)
         sx = sy = image_scale
         lidar2img = scale_lidar2img(lidar2img, sx, sy)
         image_hw = (int(round(H * sy)), int(round(W * sx)))
