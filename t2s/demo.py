@@ -76,9 +76,8 @@ def run_demo(out="demo", budget: dict | None = None, threads: int = 2) -> dict:
     log = plots.read_train_log(run / "log.jsonl")
     fig = plots.plot_loss_curves(log)
     fig.savefig(figs / "loss_curves.png", dpi=110, bbox_inches="tight")
-    steps = max((r.get("step", 0) for r in log if r.get("event") == "train"), default=0)
-    train_s = max((r.get("train_time_s", 0.0) for r in log if r.get("event") == "train"),
-                  default=0.0)
+    steps = int(summary.get("step", 0))
+    train_s = float(summary.get("train_time_s", 0.0))
     times["train"] = time.monotonic() - t
     print(f"[demo] trained {steps} steps in {train_s:.0f} s of training time", flush=True)
 

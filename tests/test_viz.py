@@ -254,3 +254,20 @@ def test_bev_responses_fuse_with_the_gates(vod_example, tiny_checkpoint):
     fused = sum(g[mods.index(m)] * resp[m] for m in mods)
     assert np.allclose(resp["fused"], fused, atol=1e-6)
     assert all(resp[m].min() >= 0 and resp[m].shape == resp["lidar"].shape for m in mods)
+
+
+def test_predicted_boxes_are_drawn_in_image_and_bev(vod_example):
+    """The explorer's 2D figure adds one red outline per predicted box to the BEV and the
+    12 projected edges of each box in front of the camera to the image."""
+    from t2s.viz.explorer import Explorer
+    ex = Explorer(vod_example, {}, radar="R1")
+    frame = ex.root.frame("00549")
+    pred = frame.boxes[:2]
+    fig = ex._figure_2d(frame, ("camera", "lidar", "radar"), pred)
+    ax_cam, ax_bev = fig.axes[0], fig.axes[1]
+    red_patches = [p for p in ax_bev.patches if p.get_edgecolor()[:3] == (0.8392156862745098,
+                                                                         0.15294117647058825,
+                                                                         0.1568627450980392)]
+    assert len(red_patches) == 2
+    red_lines = [ln for ln in ax_cam.lines if ln.get_color() == "#d62728"]
+    assert len(red_lines) == 24

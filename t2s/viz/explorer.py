@@ -128,7 +128,7 @@ class Explorer:
             cam = transform_points(corners, T)
             if (cam[:, 2] <= 0.1).any():
                 continue
-            uv = project_to_image(cam, P2)
+            uv, _ = project_to_image(cam, P2)
             for a, b in EDGES:
                 ax.plot(uv[[a, b], 0], uv[[a, b], 1], color="#d62728", lw=1.2)
 
