@@ -55,7 +55,7 @@ def test_dataset_figures_on_real_frames(vod_example, tmp_path):
 def test_loss_series_from_a_train_log(tmp_path):
     log = tmp_path / "log.jsonl"
     log.write_text('{"event": "start", "step": 0}\n'
-                   '{"event": "train", "step": 1, "lr": 0.1, "total": 3.0, "l1": 1.0}\n'
+                   '{"event": "train", "step": 1, "lr": 0.1, "total": 3.0, "l1": 1.0, "num_targets": 3}\n'
                    '{"event": "eval", "step": 1, "EAA": 0.0}\n'
                    '{"event": "train", "step": 2, "lr": 0.1, "total": 2.0, "l1": 0.5}\n')
     s = plots.loss_series(plots.read_train_log(log))

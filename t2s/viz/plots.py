@@ -229,14 +229,15 @@ def read_train_log(path) -> list[dict]:
 
 
 def loss_series(records) -> dict:
-    """``{loss name: (steps, values)}`` from the ``train`` events (numeric keys only)."""
+    """``{loss name: (steps, values)}`` from the ``train`` events (numeric keys only; counts
+    such as ``num_targets`` are not losses and are left out)."""
     skip = {"step", "epoch", "lr", "grad_norm", "step_s", "data_s", "train_time_s", "event"}
     series: dict = {}
     for r in records:
         if r.get("event") != "train":
             continue
         for k, v in r.items():
-            if k not in skip and isinstance(v, (int, float)):
+            if k not in skip and not k.startswith("num_") and isinstance(v, (int, float)):
                 series.setdefault(k, ([], []))
                 series[k][0].append(r["step"])
                 series[k][1].append(v)
