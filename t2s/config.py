@@ -44,7 +44,10 @@ class DataConfig:
     root: str = "data/synth"            # VoD-layout root (relative paths resolve from the cwd)
     train_split: str = "train"
     val_split: str = "val"
-    image_scale: float = 1.0            # resize factor applied to every image (folded into lidar2img)
+    image_scale: float = 1.0            # input image size relative to VoD's 1936 x 1216 camera
+    #   (folded into lidar2img); a root written smaller (synthetic --image-scale s, recorded in
+    #   its synth.json) is resized by min(1, image_scale / s), so presets mean the same on
+    #   every root and images are never enlarged
     range_filter: bool = True           # drop points / boxes outside point_range (paper: on)
     flip_prob: float = 0.5              # random mirror about the LiDAR x axis in training
     repeat: int = 2                     # RepeatDataset factor (paper: 2)

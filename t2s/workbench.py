@@ -97,7 +97,8 @@ def frame_batch(frame, cfg) -> dict:
     from .data.dataset import collate, make_sample
     sample = make_sample(frame, cfg.model.modalities, cfg.model.point_range,
                          image_scale=cfg.data.image_scale, flip=False,
-                         range_filter=cfg.data.range_filter)
+                         range_filter=cfg.data.range_filter,
+                         max_lidar_points=cfg.data.max_lidar_points)
     return collate([sample])
 
 

@@ -176,6 +176,10 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
     sample = {"frame_id": str(frame.frame_id), "prompt": frame.prompt or "", "flipped": flip}
 
     image = None
+    # image_scale is the input size relative to VoD's full-resolution camera; a root written
+    # already shrunk (synthetic --image-scale) is resized by the remaining factor only, and
+    # never enlarged (a root smaller than the requested scale is used at its own size)
+    image_scale = min(1.0, float(image_scale) / float(getattr(frame, "pixel_scale", 1.0) or 1.0))
     if "camera" in modalities:
         image = _normalise(frame.image)
         image, sx, sy = resize_image(image, image_scale)

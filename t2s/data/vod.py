@@ -85,6 +85,7 @@ class Frame:
     all_boxes: np.ndarray | None = None
     objects: list | None = None
     radar_choice: str | None = None
+    pixel_scale: float = 1.0            # image size relative to VoD's 1936 x 1216 (VoDRoot.pixel_scale)
     _image: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -190,6 +191,12 @@ class VoDRoot:
         boxes are in the shrunk image's pixels, so the VoD 40 px height rule becomes
         ``40 * pixel_scale`` there (``t2s.eval.vod_protocol.evaluate_vod(min_height=...)``).
         """
+        if getattr(self, "_pixel_scale", None) is not None:
+            return self._pixel_scale
+        self._pixel_scale = self._read_pixel_scale()
+        return self._pixel_scale
+
+    def _read_pixel_scale(self) -> float:
         meta = self.root / "synth.json"
         if meta.is_file():
             scale = _read_json(meta).get("image_scale", 1.0)
@@ -388,7 +395,7 @@ class VoDRoot:
             classes=np.asarray(labels.name, dtype=object),
             moving=np.asarray(labels.truncated) == 1, has_labels=has_labels, cues=cues,
             meaning=meaning, all_labels=all_labels, all_boxes=all_boxes, objects=objects,
-            radar_choice=self.radar)
+            radar_choice=self.radar, pixel_scale=self.pixel_scale)
 
     def __repr__(self) -> str:
         sp = ", ".join(f"{k}: {len(v)}" for k, v in self.splits.items())

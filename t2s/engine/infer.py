@@ -132,17 +132,25 @@ def write_kitti(records, folder) -> Path:
 
 
 def score_records(records) -> dict:
-    """VoD protocol + grounding accuracy + breakdowns of one prediction set."""
-    from ..eval.vod_protocol import evaluate_vod
+    """VoD protocol + grounding accuracy + breakdowns of one prediction set.
+
+    The 40 px height rule is applied in the root's own pixels: ``40 * pixel_scale`` for a
+    root written at a reduced image scale (labels and predictions are in those pixels).
+    """
+    from ..eval.vod_protocol import MIN_HEIGHT, evaluate_vod
     gt = [rec["frame"].labels for rec in records]
     dt = [_labels_of(rec) for rec in records]
-    vod = evaluate_vod(gt, dt)
-    grounding, breakdown = _grounding(records, gt, dt)
+    scales = {float(getattr(rec["frame"], "pixel_scale", 1.0)) for rec in records} or {1.0}
+    if len(scales) > 1:
+        raise ValueError(f"frames of different image scales in one evaluation: {sorted(scales)}")
+    min_height = MIN_HEIGHT * scales.pop()
+    vod = evaluate_vod(gt, dt, min_height=min_height)
+    grounding, breakdown = _grounding(records, gt, dt, min_height)
     return {"EAA": vod["EAA"], "DCA": vod["DCA"], "grounding": grounding,
             "breakdown": breakdown}
 
 
-def _grounding(records, gt, dt):
+def _grounding(records, gt, dt, min_height):
     from ..eval import grounding as G
     top1 = [rec["top1_box"][None] for rec in records]
     targets = [np.asarray(rec["frame"].boxes, dtype=np.float64).reshape(-1, 7) for rec in records]
@@ -151,7 +159,8 @@ def _grounding(records, gt, dt):
     from ..eval import breakdown as Bd
     cues = [tuple(r["frame"].cues) if r["frame"].cues is not None else None for r in records]
     bd = Bd.breakdown(gt, dt, top1, targets, cues=cues,
-                      classes=[list(r["frame"].classes) for r in records])
+                      classes=[list(r["frame"].classes) for r in records],
+                      min_height=min_height)
     return acc, bd
 
 

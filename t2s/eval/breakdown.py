@@ -23,7 +23,7 @@ import numpy as np
 
 from ..data.kitti import Labels
 from .grounding import accuracy_table, top1_ious
-from .vod_protocol import CLASSES, FrameSet, evaluate_vod
+from .vod_protocol import CLASSES, MIN_HEIGHT, FrameSet, evaluate_vod
 
 __all__ = ["CUE_SETS", "cue_key", "distance_bins", "breakdown"]
 
@@ -58,10 +58,10 @@ def distance_bins(edges=DISTANCE_EDGES) -> dict:
     return out
 
 
-def _group(gt, dt, sel, ious) -> dict:
+def _group(gt, dt, sel, ious, min_height=MIN_HEIGHT) -> dict:
     sel = np.asarray(sel, dtype=bool)
     res = evaluate_vod([gt[i] for i in np.nonzero(sel)[0]], [dt[i] for i in np.nonzero(sel)[0]],
-                       regions=("EAA",))["EAA"]
+                       regions=("EAA",), min_height=min_height)["EAA"]
     out = {"frames": int(sel.sum()), "EAA_mAP_3d_R11": res["mAP_3d_R11"],
            "EAA_mAP_3d_R40": res["mAP_3d_R40"]}
     out.update({k: v for k, v in accuracy_table(ious[sel]).items() if k != "n"})
@@ -71,7 +71,7 @@ def _group(gt, dt, sel, ious) -> dict:
 
 def breakdown(gt: Sequence[Labels], dt: Sequence[Labels], top1, targets, cues=None,
               classes=None, edges=DISTANCE_EDGES, mode: str = "oriented",
-              frame: str = "lidar") -> dict:
+              frame: str = "lidar", min_height: float = MIN_HEIGHT) -> dict:
     """AP and Acc by cue set, class and distance bin (one prompt per frame).
 
     gt / dt: per-frame referred labels and predictions (camera frame, as for
@@ -92,10 +92,10 @@ def breakdown(gt: Sequence[Labels], dt: Sequence[Labels], top1, targets, cues=No
         for k in CUE_SETS:
             sel = keys == k
             if sel.any():
-                out["cues"][k] = _group(gt, dt, sel, ious)
+                out["cues"][k] = _group(gt, dt, sel, ious, min_height)
     # ---- by class
     classes = [list(g.name) for g in gt] if classes is None else [list(c) for c in classes]
-    full = evaluate_vod(FrameSet.from_labels(gt, dt), regions=("EAA", "DCA"))
+    full = evaluate_vod(FrameSet.from_labels(gt, dt), regions=("EAA", "DCA"), min_height=min_height)
     kinds = np.array([c[0] if c and all(x == c[0] for x in c) else ("mixed" if c else "")
                       for c in classes], dtype=object)
     for c in list(CLASSES) + sorted(set(kinds) - set(CLASSES) - {""}):
@@ -110,7 +110,7 @@ def breakdown(gt: Sequence[Labels], dt: Sequence[Labels], top1, targets, cues=No
             out["class"][c] = entry
     # ---- by distance bin
     regions = distance_bins(edges)
-    by_region = evaluate_vod(FrameSet.from_labels(gt, dt), regions=regions)
+    by_region = evaluate_vod(FrameSet.from_labels(gt, dt), regions=regions, min_height=min_height)
     near = np.array([np.hypot(g.loc[:, 0], g.loc[:, 2]).min() if len(g) else np.nan for g in gt])
     for name, inside in regions.items():
         lo_hi = inside(np.stack([np.nan_to_num(near, nan=-1.0), np.zeros(n), np.zeros(n)], 1))
