@@ -44,7 +44,7 @@ from pathlib import Path
 
 import yaml
 
-from t2s.io import atomic_write_json, atomic_write_text
+from t2s.io import atomic_write_json, atomic_write_text, flatten_dict
 from t2s.notebook_params import (METRICS_FILE, check_type, declared_parameters, slug)
 
 STATUS_FILE = "status.json"
@@ -322,18 +322,6 @@ def run_sweep(notebook, grid, out, jobs: int = 1, kernel_name: str | None = None
     return results
 
 
-def flatten(d: dict, prefix: str = "") -> dict:
-    """{"eaa": {"mAP": 1}} -> {"eaa.mAP": 1}."""
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def collect(out, runs: list[Run] | None = None) -> dict:
     """Gather every run folder of a sweep into ``results.{csv,md,json}``.
 
@@ -353,7 +341,7 @@ def collect(out, runs: list[Run] | None = None) -> dict:
         m = _read_json(out / r.name / METRICS_FILE) or {}
         row = {"run": r.name, "status": st.get("status", "missing"), **r.params,
                "duration_s": st.get("duration_s")}
-        row.update(flatten(m.get("metrics", {})))
+        row.update(flatten_dict(m.get("metrics", {})))
         err = st.get("error")
         row["error"] = f"{err['ename']}: {err['evalue']}" if err else ""
         rows.append(row)

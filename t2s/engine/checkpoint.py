@@ -16,14 +16,14 @@ checkpoint intact.
 """
 from __future__ import annotations
 
-import os
 import random
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from ..io import atomic_write, flatten_dict
 
 FORMAT = "t2s-checkpoint"
 VERSION = 1
@@ -87,19 +87,7 @@ def save_checkpoint(path, *, model, optimizer=None, scheduler=None, step=0, epoc
         "config": config if config is not None else {},
         "extra": dict(extra or {}),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: torch.save(state, f))
 
 
 def resolve_checkpoint(path) -> Path:
@@ -175,20 +163,9 @@ def load_model_state(model, state: dict) -> None:
     target.load_state_dict(theirs, strict=True)
 
 
-def flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def config_differences(saved: dict, current: dict, ignore=RESUME_MAY_DIFFER) -> list:
     """Dotted keys whose values differ between two config dicts (lists/tuples compared equal)."""
-    a, b = flatten(saved), flatten(current)
+    a, b = flatten_dict(saved), flatten_dict(current)
 
     def norm(v):
         return [norm(x) for x in v] if isinstance(v, (list, tuple)) else v
