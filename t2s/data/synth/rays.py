@@ -113,15 +113,7 @@ def cast_grid(origin, dirs, walls, parts, select):
     """
     shape = dirs.shape[:2]
     flat = dirs.reshape(-1, 3)
-    t = ray_ground(origin, flat)
-    kind = np.where(np.isfinite(t), KIND_GROUND, KIND_NONE).astype(np.int8)
-    index = np.full(t.shape, -1, dtype=np.int32)
-    for k, wall in enumerate(walls):
-        tw = ray_wall(origin, flat, wall)
-        closer = tw < t
-        t = np.where(closer, tw, t)
-        kind[closer] = KIND_WALL
-        index[closer] = k
+    t, kind, index = _background_hits(origin, flat, walls)
     t = t.reshape(shape)
     kind = kind.reshape(shape)
     index = index.reshape(shape)
@@ -151,18 +143,24 @@ def cast_grid(origin, dirs, walls, parts, select):
     return Hits(t=t, kind=kind, index=index, axis=axis, unoccluded=unocc)
 
 
-def cast_rays(origin, dirs, walls, parts):
-    """Nearest hit of a few arbitrary rays (R, 3) (no sub-grid selection) -> t, kind, index."""
-    flat = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+def _background_hits(origin, flat, walls):
+    """Nearest hit of rays (R, 3) on the ground and the walls -> t (R,), kind (R,), index (R,)."""
     t = ray_ground(origin, flat)
     kind = np.where(np.isfinite(t), KIND_GROUND, KIND_NONE).astype(np.int8)
-    index = np.full(len(flat), -1, dtype=np.int32)
+    index = np.full(t.shape, -1, dtype=np.int32)
     for k, wall in enumerate(walls):
         tw = ray_wall(origin, flat, wall)
         closer = tw < t
         t = np.where(closer, tw, t)
         kind[closer] = KIND_WALL
         index[closer] = k
+    return t, kind, index
+
+
+def cast_rays(origin, dirs, walls, parts):
+    """Nearest hit of a few arbitrary rays (R, 3) (no sub-grid selection) -> t, kind, index."""
+    flat = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+    t, kind, index = _background_hits(origin, flat, walls)
     for p in range(len(parts)):
         tp, _ = ray_box(origin, flat, parts[p], need_axis=False)
         closer = tp < t
