@@ -329,27 +329,16 @@ def paper_table(results: dict, kind: str | None = None) -> tuple[list[str], list
                  _mark(str(r.get("fusion", "")).startswith("spma")),
                  *[metric(r, c) for c in REGION_COLUMNS]] for r in rows]
         body.sort(key=lambda b: (b[0] == "yes") * 1 + (b[1] == "yes") * 1.5)
-    elif kind == "samplers":
-        head = ["Samplers", *REGION_COLUMNS]
-        order = list(SAMPLER_NAMES)
-        rows = sorted(rows, key=lambda r: order.index(r["sampler"]) if r.get("sampler") in order
+    elif kind in ("samplers", "fusions", "lrps_internals"):
+        title, key, names = {"samplers": ("Samplers", "sampler", SAMPLER_NAMES),
+                             "fusions": ("Fusion Strategies", "fusion", FUSION_NAMES),
+                             "lrps_internals": ("Variant", "sampler", LRPS_NAMES)}[kind]
+        head = [title, *REGION_COLUMNS]
+        order = list(names)
+        rows = sorted(rows, key=lambda r: order.index(r[key]) if r.get(key) in order
                       else len(order))
-        body = [[SAMPLER_NAMES.get(r.get("sampler"), r.get("sampler")),
-                 *[metric(r, c) for c in REGION_COLUMNS]] for r in rows]
-    elif kind == "fusions":
-        head = ["Fusion Strategies", *REGION_COLUMNS]
-        order = list(FUSION_NAMES)
-        rows = sorted(rows, key=lambda r: order.index(r["fusion"]) if r.get("fusion") in order
-                      else len(order))
-        body = [[FUSION_NAMES.get(r.get("fusion"), r.get("fusion")),
-                 *[metric(r, c) for c in REGION_COLUMNS]] for r in rows]
-    elif kind == "lrps_internals":
-        head = ["Variant", *REGION_COLUMNS]
-        order = list(LRPS_NAMES)
-        rows = sorted(rows, key=lambda r: order.index(r["sampler"]) if r.get("sampler") in order
-                      else len(order))
-        body = [[LRPS_NAMES.get(r.get("sampler"), r.get("sampler")),
-                 *[metric(r, c) for c in REGION_COLUMNS]] for r in rows]
+        body = [[names.get(r.get(key), r.get(key)), *[metric(r, c) for c in REGION_COLUMNS]]
+                for r in rows]
     elif kind == "spma_internals":
         head = ["Variant", *REGION_COLUMNS]
         body = [[_spma_variant(r), *[metric(r, c) for c in REGION_COLUMNS]] for r in rows]
