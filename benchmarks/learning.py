@@ -25,7 +25,9 @@ Writes, atomically, after every run (so a partial sweep is readable):
     .venv/bin/python benchmarks/learning.py --frames 60 --budget-s 30 --eval-every-s 10 --results benchmarks/results/learning_smoke.json
 
 The data root is generated with the benchmark generator at its frozen defaults
-(``python -m t2s synth ROOT --frames N --seed S``) unless ``--root`` names an existing one.
+(``python -m t2s synth ROOT --frames N --seed S --image-scale 0.25``; the image scale only
+sets the stored image size) unless ``--root`` names an existing one. A run folder is resumed
+when it holds a checkpoint of the same run (``learning_run.json``), refused otherwise.
 """
 from __future__ import annotations
 
@@ -66,10 +68,10 @@ def ensure_root(args) -> Path:
         if not (root / "lidar" / "ImageSets").is_dir():
             sys.exit(f"error: {root}: not a generated root (no lidar/ImageSets)")
         return root
-    root = REPO / "data" / f"learning_synth_{args.frames}_seed{args.seed}"
+    root = REPO / "data" / f"learning_synth_{args.frames}_seed{args.seed}_s{args.image_scale:g}"
     if not (root / "lidar" / "ImageSets" / "val.txt").exists():
         cmd = [sys.executable, "-m", "t2s", "synth", str(root), "--frames", str(args.frames),
-               "--seed", str(args.seed)]
+               "--seed", str(args.seed), "--image-scale", str(args.image_scale)]
         print("+", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, cwd=REPO)
     return root
@@ -82,15 +84,27 @@ def _rel(path) -> str:
 
 
 def train_run(name, overrides, root, args, out: Path) -> dict:
+    from t2s.io import atomic_write_json
     run_dir = out / name
     base = [f"data.root={root}", f"train.time_budget_s={args.budget_s}",
             f"train.eval_every_s={args.eval_every_s}", "train.eval_every=0",
             f"train.seed={args.seed}", f"train.num_threads={args.threads}",
             f"train.eval_max_frames={args.eval_max_frames}", "train.ckpt_every=0",
             *args.override]
+    # A run folder is resumed only when it was started by this experiment with the same data
+    # and settings: the engine lets data.root differ on resume (data that moved), which here
+    # would silently continue a run on another benchmark.
+    marker = run_dir / "learning_run.json"
+    spec = {"preset": args.preset, "root": _rel(root), "overrides": [
+        o.replace(str(root), _rel(root)) for o in base] + overrides}
+    resume = (run_dir / "checkpoint").exists()
+    if resume and (not marker.exists() or json.loads(marker.read_text()) != spec):
+        sys.exit(f"error: {run_dir}: holds a checkpoint of another run (no or different "
+                 f"{marker.name}); delete the folder or pass another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(marker, spec)
     cmd = [sys.executable, "-m", "t2s", "train", "--config", args.preset, "--out", str(run_dir),
-           "--no-progress", *(["--resume"] if (run_dir / "checkpoint").exists() else []),
-           *base, *overrides]
+           "--no-progress", *(["--resume"] if resume else []), *base, *overrides]
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "PYTHONPATH": str(REPO)}
     print("+", " ".join(cmd), flush=True)
     t0 = time.time()
@@ -114,10 +128,11 @@ def train_run(name, overrides, root, args, out: Path) -> dict:
         "Acc@0.25": report["grounding"]["Acc@0.25"], "Acc@0.5": report["grounding"]["Acc@0.5"],
         "breakdown_cues": report["breakdown"].get("cues", {}),
         "dropout": report["dropout"],
+        "budget_s": args.budget_s,
         "curve": curve, "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
         "parameters": start.get("parameters"), "val_frames": report["frames"],
         "wall_s": {"train_process": round(train_wall, 1), "evaluate": round(time.time() - t1, 1)},
-        "overrides": [o.replace(str(root), _rel(root)) for o in base] + overrides,
+        "overrides": spec["overrides"],
         "run_dir": _rel(run_dir),
     }
 
@@ -159,6 +174,10 @@ def main(argv=None) -> int:
                    help="frames to generate (scenes are dealt 59/15/26 %% to train/val/test: "
                         "1000 -> 150 val frames; default 1000)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-scale", type=float, default=0.25,
+                   help="image scale the root is written at (default 0.25 = the lite preset's "
+                        "input size, so training does not shrink full-size images every step; "
+                        "the rest of the generator stays at its frozen defaults)")
     p.add_argument("--root", default=None, help="use this generated root instead")
     p.add_argument("--preset", default="lite")
     p.add_argument("--threads", type=int, default=2)
@@ -180,19 +199,20 @@ def main(argv=None) -> int:
     results = json.loads(res_path.read_text()) if res_path.exists() else {}
     results.setdefault("runs", {})
     results["meta"] = {
-        "preset": args.preset, "budget_s": args.budget_s, "eval_every_s": args.eval_every_s,
-        "root": _rel(root), "frames": args.frames, "seed": args.seed, "threads": args.threads,
+        "preset": args.preset, "eval_every_s": args.eval_every_s,
+        "root": _rel(root), "frames": args.frames, "seed": args.seed,
+        "image_scale": args.image_scale, "threads": args.threads,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.system()}",
         "python": platform.python_version(),
         "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) if argv is None else
         " ".join(["learning.py", *argv]),
     }
+    cmds = results.get("commands", [])
+    results["commands"] = cmds + [results["meta"]["command"]] if results["meta"]["command"] \
+        not in cmds else cmds  # every invocation that wrote runs into this file
     import torch
     results["meta"]["torch"] = torch.__version__
-    if args.budget_s < 1800:
-        results["meta"]["note"] = (f"short run: {args.budget_s:g} s of training per run, far "
-                                   f"below the experiment's 30 min; these numbers only show "
-                                   f"that the pipeline runs end to end")
+    results["meta"].pop("note", None)  # each run records its own budget_s
     todo = [r for r in args.runs if r not in ALIASES] + \
         [r for r in args.runs if r in ALIASES and ALIASES[r] not in args.runs]
     for name in todo:
