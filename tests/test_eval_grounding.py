@@ -89,6 +89,13 @@ def test_breakdown_groups_match_the_protocol_on_subsets():
     sub = evaluate_vod([gts[0], gts[2]], [dts[0], dts[2]], regions=("EAA",))["EAA"]
     assert c["EAA_mAP_3d_R11"] == pytest.approx(sub["mAP_3d_R11"])
     assert bd["cues"]["C+L+R"]["Acc@0.25"] == 0.0  # no prediction
+    # pooled by sensor: frames 0, 2, 3 need the camera, frame 1 does not; 1 and 3 need radar
+    assert bd["sensor"]["needs C"]["prompts"] == 3 and bd["sensor"]["no C"]["prompts"] == 1
+    assert bd["sensor"]["needs C"]["Acc@0.5"] == pytest.approx(100 / 3)
+    assert bd["sensor"]["needs R"]["prompts"] == 2 and bd["sensor"]["no R"]["prompts"] == 2
+    assert "no L" in bd["sensor"] and bd["sensor"]["needs L"]["Acc@0.5"] == 50.0
+    sub = evaluate_vod([gts[1], gts[3]], [dts[1], dts[3]], regions=("EAA",))["EAA"]
+    assert bd["sensor"]["needs R"]["EAA_mAP_3d_R11"] == pytest.approx(sub["mAP_3d_R11"])
     assert bd["class"]["Pedestrian"]["prompts"] == 1 and bd["class"]["Pedestrian"]["Acc@0.5"] == 100.0
     assert bd["class"]["Car"]["prompts"] == 2
     assert bd["distance"]["0-10m"]["prompts"] == 1 and bd["distance"]["20-30m"]["prompts"] == 1

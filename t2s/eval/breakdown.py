@@ -5,6 +5,10 @@ All from the same predictions that the headline numbers use:
 * **cue set** (C, L, R, C+L, C+R, L+R, C+L+R): the frames whose prompt needs exactly that
   set of sensors (``prompt_meta`` sidecar ``cues``); AP is the VoD protocol on those frames
   only, Acc on their prompts.
+* **sensor** (``needs C`` / ``no C``, and the same for L and R): the cue sets pooled by
+  whether the prompt needs that sensor (colour and appearance need the camera, motion the
+  radar), so a sensor's effect is read on larger groups than single cue sets; frames without
+  cue metadata are in neither.
 * **class**: AP is the protocol's per-class AP; Acc is over the prompts whose targets are
   all of that class (a prompt with targets of several classes counts under ``"mixed"``).
 * **distance bin** (ground distance ``hypot(x, z)`` of the camera-frame location, metres):
@@ -85,14 +89,20 @@ def breakdown(gt: Sequence[Labels], dt: Sequence[Labels], top1, targets, cues=No
     ious = top1_ious(top1, targets, mode=mode, frame=frame)
     if len(ious) != n:
         raise ValueError(f"{len(ious)} prompts for {n} frames: one prompt per frame expected")
-    out = {"cues": {}, "class": {}, "distance": {}}
-    # ---- by cue set
+    out = {"cues": {}, "sensor": {}, "class": {}, "distance": {}}
+    # ---- by cue set, and pooled by whether the prompt needs a given sensor
     if cues is not None:
         keys = np.array([cue_key(c) or "" for c in cues], dtype=object)
         for k in CUE_SETS:
             sel = keys == k
             if sel.any():
                 out["cues"][k] = _group(gt, dt, sel, ious, min_height)
+        known = keys != ""
+        for letter in "CLR":
+            needs = np.array([letter in k.split("+") for k in keys])
+            for name, sel in ((f"needs {letter}", needs & known), (f"no {letter}", ~needs & known)):
+                if sel.any():
+                    out["sensor"][name] = _group(gt, dt, sel, ious, min_height)
     # ---- by class
     classes = [list(g.name) for g in gt] if classes is None else [list(c) for c in classes]
     full = evaluate_vod(FrameSet.from_labels(gt, dt), regions=("EAA", "DCA"), min_height=min_height)
