@@ -115,10 +115,20 @@ def train_run(name, overrides, root, args, out: Path) -> dict:
     print("+", " ".join(ev_cmd), flush=True)
     t1 = time.time()
     subprocess.run(ev_cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
+    walls = {"train_process": round(train_wall, 1), "evaluate": round(time.time() - t1, 1)}
+    return record(run_dir, walls)
+
+
+def record(run_dir: Path, walls: dict | None = None) -> dict:
+    """A run's entry of learning.json, read from its folder: ``config.yaml`` (budget),
+    ``learning_run.json`` (overrides), ``log.jsonl`` (curve, steps) and ``eval_val/report.json``."""
+    import yaml
     report = json.loads((run_dir / "eval_val" / "report.json").read_text())
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    marker = run_dir / "learning_run.json"
+    spec = json.loads(marker.read_text()) if marker.exists() else {}
     log = _log(run_dir / "log.jsonl")
-    curve = [[r["train_time_s"], r["EAA_mAP"]] for r in log if r["event"] == "eval"
-             and "EAA_mAP" in r]
+    evals = [r for r in log if r["event"] == "eval" and "EAA_mAP" in r]
     end = next((r for r in reversed(log) if r["event"] == "end"), {})
     start = next((r for r in log if r["event"] == "start"), {})
     return {
@@ -127,14 +137,42 @@ def train_run(name, overrides, root, args, out: Path) -> dict:
         "EAA_per_class": {c: report["EAA"][c]["3d_R11"] for c in ("Car", "Pedestrian", "Cyclist")},
         "Acc@0.25": report["grounding"]["Acc@0.25"], "Acc@0.5": report["grounding"]["Acc@0.5"],
         "breakdown_cues": report["breakdown"].get("cues", {}),
+        "breakdown_sensor": report["breakdown"].get("sensor", {}),
         "dropout": report["dropout"],
-        "budget_s": args.budget_s,
-        "curve": curve, "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
+        "budget_s": float(cfg["train"]["time_budget_s"]),
+        "curve": [[r["train_time_s"], r["EAA_mAP"]] for r in evals],
+        "curve_steps": {str(r["train_time_s"]): r["step"] for r in evals},
+        "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
         "parameters": start.get("parameters"), "val_frames": report["frames"],
-        "wall_s": {"train_process": round(train_wall, 1), "evaluate": round(time.time() - t1, 1)},
-        "overrides": spec["overrides"],
-        "run_dir": _rel(run_dir),
+        "wall_s": walls, "overrides": spec.get("overrides"), "run_dir": _rel(run_dir),
     }
+
+
+def same_budget(results: dict) -> dict:
+    """Every run's val EAA mAP at the smallest training budget among the runs.
+
+    A run trained longer is read off its learning curve at that budget (the lite preset's
+    learning rate is constant after warm-up, so the first ``budget_s`` seconds of a longer run
+    are a run of ``budget_s``); runs of exactly that budget give their final number.
+    """
+    runs = {k: v for k, v in results["runs"].items() if "alias_of" not in v}
+    budgets = [v.get("budget_s") for v in runs.values() if v.get("budget_s")]
+    if not budgets:
+        return {}
+    b = min(budgets)
+    out = {"budget_s": b, "EAA_mAP": {}, "steps": {}}
+    for name, v in runs.items():
+        if v.get("budget_s") == b:
+            out["EAA_mAP"][name], out["steps"][name] = v["EAA_mAP"], v.get("steps")
+            continue
+        point = next((p for p in v.get("curve", []) if p[0] >= b - 5.0), None)
+        if point is not None and point[0] <= b + 60.0:
+            out["EAA_mAP"][name] = point[1]
+            out["steps"][name] = v.get("curve_steps", {}).get(str(point[0]))
+    for name, src in ALIASES.items():
+        if src in out["EAA_mAP"] and name in results["runs"]:
+            out["EAA_mAP"][name], out["steps"][name] = out["EAA_mAP"][src], out["steps"][src]
+    return out
 
 
 def plot(results: dict, path: Path) -> None:
@@ -186,6 +224,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(REPO / "runs" / "learning"),
                    help="run folders (default runs/learning, git-ignored)")
     p.add_argument("--results", default=str(REPO / "benchmarks" / "results" / "learning.json"))
+    p.add_argument("--collect", action="store_true",
+                   help="train nothing: rebuild the named runs' entries from their folders "
+                        "under --out (e.g. after the report format grew), keeping wall times")
     args = p.parse_args(argv)
     unknown = [r for r in args.runs if r not in RUNS]
     if unknown:
@@ -217,7 +258,10 @@ def main(argv=None) -> int:
         [r for r in args.runs if r in ALIASES and ALIASES[r] not in args.runs]
     for name in todo:
         src = ALIASES.get(name, name)
-        r = train_run(src, RUNS[src], root, args, out)
+        if args.collect:
+            r = record(out / src, (results["runs"].get(src) or {}).get("wall_s"))
+        else:
+            r = train_run(src, RUNS[src], root, args, out)
         results["runs"][src] = r
         results["EAA_mAP"] = {k: v["EAA_mAP"] for k, v in results["runs"].items()}
         atomic_write_json(res_path, results)
@@ -227,6 +271,7 @@ def main(argv=None) -> int:
         if name in args.runs and src in results["runs"]:
             results["runs"][name] = {**results["runs"][src], "alias_of": src}
     results["EAA_mAP"] = {k: v["EAA_mAP"] for k, v in results["runs"].items()}
+    results["same_budget"] = same_budget(results)
     atomic_write_json(res_path, results)
     plot(results, res_path.with_name(res_path.stem + "_curves.png"))
     print(json.dumps(results["EAA_mAP"], indent=2))
