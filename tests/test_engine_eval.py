@@ -78,11 +78,19 @@ def test_evaluate_writes_kitti_files_and_the_report(run_dir, root):
     assert saved["grounding"]["n"] == len(ids)
     assert {"cues", "class", "distance"} <= set(saved["breakdown"])
     assert set(saved["dropout"]) == {"none", "-camera", "-lidar", "-radar"}
+    # the pooled sensor breakdown per dropped sensor; "none" is the main breakdown
+    assert set(saved["dropout_by_sensor"]) == set(saved["dropout"])
+    assert saved["dropout_by_sensor"]["none"] == saved["breakdown"]["sensor"]
+    for drop, groups in saved["dropout_by_sensor"].items():
+        n = {g: v["prompts"] for g, v in groups.items()}
+        for x in "CLR":  # every prompt with cue metadata is in exactly one of the pair
+            assert n.get(f"needs {x}", 0) + n.get(f"no {x}", 0) == len(ids), (drop, n)
     assert saved["frames"] == len(ids) and saved["split"] == "val"
     assert (out / "pred_drop-radar").is_dir()
     md = (out / "report.md").read_text()
     for words in ("VoD protocol", "| EAA |", "| DCA |", "Grounding", "Modality dropout",
-                  "| -lidar |", "Breakdown by class"):
+                  "| -lidar |", "Breakdown by class", "Breakdown by sensor",
+                  "Modality dropout by needed sensor"):
         assert words in md
     assert rep["dropout"]["none"]["EAA_mAP"] == saved["EAA"]["mAP_3d_R11"]
 

@@ -35,7 +35,7 @@ from ..io import atomic_write_json, atomic_write_text
 from .checkpoint import load_checkpoint, load_model_state
 
 REPORT_KEYS = ("checkpoint", "step", "split", "frames", "sensors", "drop", "EAA", "DCA",
-               "grounding", "breakdown", "dropout", "timing")
+               "grounding", "breakdown", "dropout", "dropout_by_sensor", "timing")
 
 
 def _eval_dataset(cfg: Config, split: str):
@@ -223,6 +223,9 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
     write_kitti(recs, out_dir / "pred")
     main = score_records(recs)
     dropout = {_drop_name(drop): summary_metrics(main)}
+    # per dropped sensor, the breakdown pooled by needed sensor: does dropping the camera
+    # hurt the prompts that need it more than the others?
+    dropout_by_sensor = {_drop_name(drop): main["breakdown"].get("sensor", {})}
     present = [m for m in model.modalities if m not in drop]
     runs = list(cfg.eval.drops)
     if drop_each and len(present) > 1:
@@ -233,12 +236,15 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
         d = tuple(drop) + (m,)
         r = predict(model, ds, cfg, drop=d, max_frames=max_frames, device=device)
         write_kitti(r, out_dir / f"pred_drop-{m}")
-        dropout[_drop_name(d)] = summary_metrics(score_records(r))
+        scores = score_records(r)
+        dropout[_drop_name(d)] = summary_metrics(scores)
+        dropout_by_sensor[_drop_name(d)] = scores["breakdown"].get("sensor", {})
     report = {
         "checkpoint": str(ckpt_path), "step": int(state["step"]), "split": split,
         "frames": len(recs), "sensors": cfg.model.sensors, "drop": list(drop),
         "EAA": main["EAA"], "DCA": main["DCA"], "grounding": main["grounding"],
         "breakdown": main["breakdown"], "dropout": dropout,
+        "dropout_by_sensor": dropout_by_sensor,
         "timing": {"seconds": round(seconds, 3),
                    "frames_per_s": round(len(recs) / max(seconds, 1e-9), 3)},
     }
@@ -313,5 +319,14 @@ def report_markdown(r: dict) -> str:
     for k, v in r["dropout"].items():
         lines.append(f"| {k} | {_f(v.get('EAA_mAP'))} | {_f(v.get('DCA_mAP'))} | "
                      f"{_f(v.get('Acc@0.25'))} | {_f(v.get('Acc@0.5'))} |")
+    by = r.get("dropout_by_sensor") or {}
+    groups = sorted({g for v in by.values() for g in v}, key=lambda g: (g[-1], g[0] != "n"))
+    if groups and len(by) > 1:
+        lines += ["", "## Modality dropout by needed sensor (EAA mAP / Acc@0.25)", "",
+                  "| dropped | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
+        for k, v in by.items():
+            lines.append(f"| {k} | " + " | ".join(
+                f"{_f(v[g].get('EAA_mAP_3d_R11'))} / {_f(v[g].get('Acc@0.25'))}" if g in v else "-"
+                for g in groups) + " |")
     lines += ["", f"Inference: {r['timing']['seconds']} s, {r['timing']['frames_per_s']} frames/s.", ""]
     return "\n".join(lines)
