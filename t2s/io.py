@@ -49,3 +49,30 @@ def atomic_write_text(path, text: str) -> None:
 
 def atomic_write_json(path, obj, indent: int = 2) -> None:
     atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=False) + "\n")
+
+
+def state_dict_mismatch(own: dict, theirs: dict, may_lack=lambda key: False,
+                        label: str = "file") -> list:
+    """What keeps ``theirs`` (a loaded state dict) from loading strictly into ``own``.
+
+    Returns message parts, empty when they match: missing keys (in ``own`` but not in
+    ``theirs``, except those ``may_lack(key)`` allows), unexpected keys, and keys whose tensor
+    shapes differ (``label`` names ``theirs`` in the shape report). At most five keys per part.
+    """
+    def few(keys):
+        return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
+
+    missing = sorted(k for k in own if k not in theirs and not may_lack(k))
+    unexpected = sorted(k for k in theirs if k not in own)
+    shapes = sorted(k for k in own if k in theirs
+                    and tuple(own[k].shape) != tuple(theirs[k].shape))
+    parts = []
+    if missing:
+        parts.append(f"missing {len(missing)} keys: {few(missing)}")
+    if unexpected:
+        parts.append(f"unexpected {len(unexpected)} keys: {few(unexpected)}")
+    if shapes:
+        parts.append(f"shape mismatch in {len(shapes)} keys: " + few(
+            [f"{k} {label} {tuple(theirs[k].shape)} vs model {tuple(own[k].shape)}"
+             for k in shapes]))
+    return parts

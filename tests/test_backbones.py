@@ -122,7 +122,7 @@ def test_load_pretrained_errors_name_option_and_file(tmp_path):
     sd = ResNet(18).state_dict()
     sd["conv1.weight"] = torch.zeros(64, 3, 3, 3)
     torch.save(sd, path)
-    with pytest.raises(ValueError, match="another shape"):
+    with pytest.raises(ValueError, match="shape mismatch"):
         ResNet(18).load_pretrained(path)
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="junk.pth"):

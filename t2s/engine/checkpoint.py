@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..io import atomic_write, flatten_dict
+from ..io import atomic_write, flatten_dict, state_dict_mismatch
 
 FORMAT = "t2s-checkpoint"
 VERSION = 1
@@ -142,22 +142,9 @@ def unwrap(model):
 def load_model_state(model, state: dict) -> None:
     """Strict load with an error listing missing / unexpected / mis-shaped keys."""
     target = unwrap(model)
-    own = target.state_dict()
     theirs = state["model"]
-    missing = sorted(set(own) - set(theirs))
-    unexpected = sorted(set(theirs) - set(own))
-    shapes = sorted(k for k in set(own) & set(theirs) if tuple(own[k].shape) != tuple(theirs[k].shape))
-    if missing or unexpected or shapes:
-        def few(keys):
-            return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
-        parts = []
-        if missing:
-            parts.append(f"missing {len(missing)} keys: {few(missing)}")
-        if unexpected:
-            parts.append(f"unexpected {len(unexpected)} keys: {few(unexpected)}")
-        if shapes:
-            parts.append("shape mismatch: " + few(
-                [f"{k} {tuple(theirs[k].shape)} vs model {tuple(own[k].shape)}" for k in shapes]))
+    parts = state_dict_mismatch(target.state_dict(), theirs, label="checkpoint")
+    if parts:
         raise CheckpointError(f"{state.get('path', '<checkpoint>')}: checkpoint does not match "
                               f"the model built from this config ({'; '.join(parts)})")
     target.load_state_dict(theirs, strict=True)

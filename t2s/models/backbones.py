@@ -28,6 +28,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..io import state_dict_mismatch
+
 __all__ = ["BasicBlock", "Bottleneck", "ResNet", "FPN", "CameraEncoder",
            "build_camera_encoder", "RESNET_SPECS", "load_state_dict_file"]
 
@@ -230,18 +232,8 @@ class ResNet(nn.Module):
         sd = load_state_dict_file(path, option)
         own = self.state_dict()
         sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
-        missing = [k for k in own if k not in sd and not k.endswith("num_batches_tracked")]
-        unexpected = [k for k in sd if k not in own]
-        shape_bad = [f"{k}: file {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
-                     for k in own if k in sd and sd[k].shape != own[k].shape]
-        if missing or unexpected or shape_bad:
-            parts = []
-            if missing:
-                parts.append(f"{len(missing)} missing (e.g. {missing[:3]})")
-            if unexpected:
-                parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})")
-            if shape_bad:
-                parts.append(f"{len(shape_bad)} with another shape (e.g. {shape_bad[:2]})")
+        parts = state_dict_mismatch(own, sd, lambda k: k.endswith("num_batches_tracked"))
+        if parts:
             raise ValueError(
                 f"{option}: {path} does not match ResNet-{self.depth} "
                 f"(base_channels={self.base_channels}) in torchvision layout: " + "; ".join(parts))
