@@ -116,7 +116,18 @@ def train_run(name, overrides, root, args, out: Path) -> dict:
     t1 = time.time()
     subprocess.run(ev_cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
     walls = {"train_process": round(train_wall, 1), "evaluate": round(time.time() - t1, 1)}
+    if args.test_split:
+        evaluate_test(run_dir, env)
     return record(run_dir, walls)
+
+
+def evaluate_test(run_dir: Path, env=None) -> None:
+    """The final checkpoint on the test split as well (no dropout): a second, larger
+    held-out set, to read how much of a difference between runs is evaluation noise."""
+    cmd = [sys.executable, "-m", "t2s", "evaluate", str(run_dir / "checkpoint"), "--split",
+           "test", "--out", str(run_dir / "eval_test")]
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
 
 
 def record(run_dir: Path, walls: dict | None = None) -> dict:
@@ -139,13 +150,27 @@ def record(run_dir: Path, walls: dict | None = None) -> dict:
         "breakdown_cues": report["breakdown"].get("cues", {}),
         "breakdown_sensor": report["breakdown"].get("sensor", {}),
         "dropout": report["dropout"],
+        "dropout_by_sensor": report.get("dropout_by_sensor", {}),
         "budget_s": float(cfg["train"]["time_budget_s"]),
         "curve": [[r["train_time_s"], r["EAA_mAP"]] for r in evals],
         "curve_steps": {str(r["train_time_s"]): r["step"] for r in evals},
         "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
         "parameters": start.get("parameters"), "val_frames": report["frames"],
         "wall_s": walls, "overrides": spec.get("overrides"), "run_dir": _rel(run_dir),
+        **_test_numbers(run_dir),
     }
+
+
+def _test_numbers(run_dir: Path) -> dict:
+    path = run_dir / "eval_test" / "report.json"
+    if not path.exists():
+        return {}
+    rep = json.loads(path.read_text())
+    return {"test": {"frames": rep["frames"], "EAA_mAP": rep["EAA"]["mAP_3d_R11"],
+                     "DCA_mAP": rep["DCA"]["mAP_3d_R11"],
+                     "Acc@0.25": rep["grounding"]["Acc@0.25"],
+                     "Acc@0.5": rep["grounding"]["Acc@0.5"],
+                     "breakdown_sensor": rep["breakdown"].get("sensor", {})}}
 
 
 def same_budget(results: dict) -> dict:
@@ -173,6 +198,62 @@ def same_budget(results: dict) -> dict:
         if src in out["EAA_mAP"] and name in results["runs"]:
             out["EAA_mAP"][name], out["steps"][name] = out["EAA_mAP"][src], out["steps"][src]
     return out
+
+
+def _f(x, nd=1) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def markdown(results: dict) -> str:
+    """The tables of RESULTS.md's learning section, from learning.json."""
+    runs = results["runs"]
+    order = [r for r in RUNS if r in runs]
+    lines = ["| run | training budget | steps | val EAA mAP | val DCA mAP | val Acc@0.25 | "
+             "val Acc@0.5 | test EAA mAP | test Acc@0.25 |", "|---" * 9 + "|"]
+    for name in order:
+        v = runs[name]
+        t = v.get("test") or {}
+        lines.append(f"| {name}{' (= ' + v['alias_of'] + ')' if 'alias_of' in v else ''} | "
+                     f"{v.get('budget_s', 0) / 60:g} min | {v.get('steps')} | {_f(v['EAA_mAP'])} | "
+                     f"{_f(v.get('DCA_mAP'))} | {_f(v.get('Acc@0.25'))} | {_f(v.get('Acc@0.5'))} | "
+                     f"{_f(t.get('EAA_mAP'))} | {_f(t.get('Acc@0.25'))} |")
+    sb = results.get("same_budget") or {}
+    if sb:
+        lines += ["", f"Same budget ({sb['budget_s'] / 60:g} min of training; a longer run read "
+                      f"off its curve):", "", "| run | steps | val EAA mAP |", "|---|---|---|"]
+        for name in order:
+            if name in sb["EAA_mAP"]:
+                lines.append(f"| {name} | {sb['steps'].get(name)} | {_f(sb['EAA_mAP'][name])} |")
+    lines += ["", "Learning curves (val EAA mAP at minutes of training):", "",
+              "| run | minutes: mAP |", "|---|---|"]
+    for name in order:
+        v = runs[name]
+        if "alias_of" in v:
+            continue
+        pts = ", ".join(f"{t / 60:.0f}: {m:.1f}" for t, m in v.get("curve", []))
+        lines.append(f"| {name} | {pts} |")
+    groups = ["needs C", "no C", "needs L", "no L", "needs R", "no R"]
+    lines += ["", "By needed sensor (val; EAA mAP / Acc@0.25, prompts in brackets):", "",
+              "| run | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
+    for name in order:
+        v = runs[name]
+        if "alias_of" in v:
+            continue
+        b = v.get("breakdown_sensor") or {}
+        lines.append(f"| {name} | " + " | ".join(
+            f"{_f(b[g]['EAA_mAP_3d_R11'])} / {_f(b[g]['Acc@0.25'])} ({b[g]['prompts']})"
+            if g in b else "-" for g in groups) + " |")
+    for name in order:
+        by = runs[name].get("dropout_by_sensor") or {}
+        if len(by) < 2 or "alias_of" in runs[name]:
+            continue
+        lines += ["", f"{name}, one sensor dropped at test time (val; EAA mAP / Acc@0.25):", "",
+                  "| dropped | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
+        for d, b in by.items():
+            lines.append(f"| {d} | " + " | ".join(
+                f"{_f(b[g]['EAA_mAP_3d_R11'])} / {_f(b[g]['Acc@0.25'])}" if g in b else "-"
+                for g in groups) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def plot(results: dict, path: Path) -> None:
@@ -227,6 +308,9 @@ def main(argv=None) -> int:
     p.add_argument("--collect", action="store_true",
                    help="train nothing: rebuild the named runs' entries from their folders "
                         "under --out (e.g. after the report format grew), keeping wall times")
+    p.add_argument("--test-split", action="store_true",
+                   help="also evaluate each final checkpoint on the test split (recorded "
+                        "under 'test'; with --collect, for runs that lack it)")
     args = p.parse_args(argv)
     unknown = [r for r in args.runs if r not in RUNS]
     if unknown:
@@ -259,6 +343,9 @@ def main(argv=None) -> int:
     for name in todo:
         src = ALIASES.get(name, name)
         if args.collect:
+            if args.test_split and not (out / src / "eval_test" / "report.json").exists():
+                evaluate_test(out / src, {**os.environ, "OMP_NUM_THREADS": str(args.threads),
+                                          "PYTHONPATH": str(REPO)})
             r = record(out / src, (results["runs"].get(src) or {}).get("wall_s"))
         else:
             r = train_run(src, RUNS[src], root, args, out)
@@ -274,6 +361,8 @@ def main(argv=None) -> int:
     results["same_budget"] = same_budget(results)
     atomic_write_json(res_path, results)
     plot(results, res_path.with_name(res_path.stem + "_curves.png"))
+    from t2s.io import atomic_write_text
+    atomic_write_text(res_path.with_suffix(".md"), markdown(results))
     print(json.dumps(results["EAA_mAP"], indent=2))
     return 0
 
