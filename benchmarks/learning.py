@@ -18,10 +18,14 @@ report (``python -m t2s evaluate ... --drop-each``: per-class AP, breakdown by r
 
 Writes, atomically, after every run (so a partial sweep is readable):
 ``benchmarks/results/learning.json`` = {"EAA_mAP": {run: val EAA mAP (3D R11, %)},
-"runs": {run: details, curve, cue breakdown}, "meta": {...}} and
-``benchmarks/results/learning_curves.png``.
+"same_budget": {...}, "runs": {run: details, curve, cue and sensor breakdowns}, "meta": {...},
+"commands": [...]}, ``learning.md`` (its tables) and ``learning_curves.png``.
 
-    .venv/bin/python benchmarks/learning.py --budget-s 1800            # the full experiment
+    .venv/bin/python benchmarks/learning.py --budget-s 1800            # every run, 30 min each
+    # as run for RESULTS.md: item 1 at 30 min, the comparisons at 15 min, then the test split
+    .venv/bin/python benchmarks/learning.py --runs tsformer C+L+R5 --budget-s 1800
+    .venv/bin/python benchmarks/learning.py --runs mafs_sum text_free L L+R5 C tsformer_learned --budget-s 900
+    .venv/bin/python benchmarks/learning.py --collect --test-split
     .venv/bin/python benchmarks/learning.py --frames 60 --budget-s 30 --eval-every-s 10 --results benchmarks/results/learning_smoke.json
 
 The data root is generated with the benchmark generator at its frozen defaults
