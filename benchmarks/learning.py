@@ -46,6 +46,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from t2s.io import atomic_write_json, atomic_write_text  # noqa: E402
 
 RUNS = {
     "tsformer": [],
@@ -87,8 +88,18 @@ def _rel(path) -> str:
     return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(path)
 
 
+def _env(threads: int) -> dict:
+    return {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(REPO)}
+
+
+def _evaluate(run_dir: Path, split: str, env: dict, *extra: str) -> None:
+    cmd = [sys.executable, "-m", "t2s", "evaluate", str(run_dir / "checkpoint"), "--split",
+           split, *extra, "--out", str(run_dir / f"eval_{split}")]
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
+
+
 def train_run(name, overrides, root, args, out: Path) -> dict:
-    from t2s.io import atomic_write_json
     run_dir = out / name
     base = [f"data.root={root}", f"train.time_budget_s={args.budget_s}",
             f"train.eval_every_s={args.eval_every_s}", "train.eval_every=0",
@@ -109,29 +120,17 @@ def train_run(name, overrides, root, args, out: Path) -> dict:
     atomic_write_json(marker, spec)
     cmd = [sys.executable, "-m", "t2s", "train", "--config", args.preset, "--out", str(run_dir),
            "--no-progress", *(["--resume"] if resume else []), *base, *overrides]
-    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "PYTHONPATH": str(REPO)}
+    env = _env(args.threads)
     print("+", " ".join(cmd), flush=True)
     t0 = time.time()
     subprocess.run(cmd, check=True, cwd=REPO, env=env)
     train_wall = time.time() - t0
-    ev_cmd = [sys.executable, "-m", "t2s", "evaluate", str(run_dir / "checkpoint"), "--split",
-              "val", "--drop-each", "--out", str(run_dir / "eval_val")]
-    print("+", " ".join(ev_cmd), flush=True)
     t1 = time.time()
-    subprocess.run(ev_cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
+    _evaluate(run_dir, "val", env, "--drop-each")
     walls = {"train_process": round(train_wall, 1), "evaluate": round(time.time() - t1, 1)}
-    if args.test_split:
-        evaluate_test(run_dir, env)
+    if args.test_split:  # a second, larger held-out set: how much of a difference is noise
+        _evaluate(run_dir, "test", env)
     return record(run_dir, walls)
-
-
-def evaluate_test(run_dir: Path, env=None) -> None:
-    """The final checkpoint on the test split as well (no dropout): a second, larger
-    held-out set, to read how much of a difference between runs is evaluation noise."""
-    cmd = [sys.executable, "-m", "t2s", "evaluate", str(run_dir / "checkpoint"), "--split",
-           "test", "--out", str(run_dir / "eval_test")]
-    print("+", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
 
 
 def record(run_dir: Path, walls: dict | None = None) -> dict:
@@ -320,8 +319,6 @@ def main(argv=None) -> int:
     if unknown:
         p.error(f"unknown runs {unknown}; choose from {list(RUNS)}")
 
-    from t2s.io import atomic_write_json
-
     root = ensure_root(args)
     out = Path(args.out)
     res_path = Path(args.results)
@@ -348,8 +345,7 @@ def main(argv=None) -> int:
         src = ALIASES.get(name, name)
         if args.collect:
             if args.test_split and not (out / src / "eval_test" / "report.json").exists():
-                evaluate_test(out / src, {**os.environ, "OMP_NUM_THREADS": str(args.threads),
-                                          "PYTHONPATH": str(REPO)})
+                _evaluate(out / src, "test", _env(args.threads))
             r = record(out / src, (results["runs"].get(src) or {}).get("wall_s"))
         else:
             r = train_run(src, RUNS[src], root, args, out)
@@ -365,7 +361,6 @@ def main(argv=None) -> int:
     results["same_budget"] = same_budget(results)
     atomic_write_json(res_path, results)
     plot(results, res_path.with_name(res_path.stem + "_curves.png"))
-    from t2s.io import atomic_write_text
     atomic_write_text(res_path.with_suffix(".md"), markdown(results))
     print(json.dumps(results["EAA_mAP"], indent=2))
     return 0
