@@ -31,7 +31,8 @@ import re
 from pathlib import Path
 from typing import Any
 
-from t2s.io import atomic_write_json
+from t2s.io import atomic_write_bytes, atomic_write_json
+from t2s.viz.canvas import png_output, to_png
 
 #: the comment papermill writes at the top of the cell it injects (papermill's default)
 INJECTED_HEADER = "# Parameters"
@@ -361,13 +362,32 @@ def read_metrics(run: Path) -> dict:
 
 
 def save_figure(params: Params, fig, name: str, dpi: int = 110) -> Path:
-    """Save a matplotlib figure (or plotly figure as HTML) as ``<run_dir>/<name>``."""
+    """Save a matplotlib figure as PNG (atomically) or a plotly figure as HTML in
+    ``<run_dir>/<name>``; returns the path. :func:`show_figure` also displays it."""
     path = Path(params.run_dir) / name
     if hasattr(fig, "savefig"):
-        fig.savefig(path, dpi=dpi, bbox_inches="tight")
+        atomic_write_bytes(path, to_png(fig, dpi=dpi))
     elif hasattr(fig, "write_html"):
         path = path.with_suffix(".html")
         fig.write_html(str(path), include_plotlyjs="cdn")
     else:
         raise TypeError(f"cannot save a {type(fig).__name__} as a figure")
+    return path
+
+
+def show_figure(params: Params, fig, name: str, dpi: int = 110) -> Path:
+    """Write a matplotlib figure as ``<run_dir>/<name>`` and display the same PNG bytes.
+
+    The figure reaches the notebook as an ``image/png`` output whatever backend the kernel
+    runs (inline in JupyterLab, Agg under papermill or nbval with ``MPLBACKEND=Agg``), so the
+    reader sees exactly the file that was written; no ``plt.show()`` is involved.
+    """
+    from IPython.display import display  # lazy: only notebooks display
+    if not hasattr(fig, "savefig"):
+        raise TypeError(f"show_figure draws matplotlib figures, not a {type(fig).__name__} "
+                        f"(save plotly figures with save_figure and display them directly)")
+    data = to_png(fig, dpi=dpi)
+    path = Path(params.run_dir) / name
+    atomic_write_bytes(path, data)
+    display(png_output(data))
     return path

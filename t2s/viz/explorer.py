@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .plots import _plt
+from .canvas import png_output, subplots, to_png
 
 NO_MODEL = "(ground truth only)"
 SENSOR_SETS = ("C+L+R5", "L+R5", "C+L", "C+R5", "L", "C", "R5")
@@ -133,8 +133,7 @@ class Explorer:
                 ax.plot(uv[[a, b], 0], uv[[a, b], 1], color="#d62728", lw=1.2)
 
     def _figure_model(self, res, frame):
-        plt = _plt()
-        fig, (a, b) = plt.subplots(1, 2, figsize=(8, 3.2))
+        fig, (a, b) = subplots(1, 2, figsize=(8, 3.2))
         if res["gates"]:
             a.bar(list(res["gates"]), list(res["gates"].values()), color="#4c72b0")
             a.set_ylim(0, 1)
@@ -187,15 +186,13 @@ def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
 
             from .scene3d import display_plotly
             print(f"frame {frame}: {res['prompt']!r}  {res['message']}")
-            display(res["figure"])
+            # PNG bytes rendered here, on the callback's thread, from Figures pyplot does
+            # not know: nothing else in the kernel can redraw them half-way
+            display(png_output(to_png(res["figure"], tight=False)))
             if view_3d:
                 display_plotly(res["figure_3d"])
             if res["figure_model"] is not None:
-                display(res["figure_model"])
-        plt = _plt()
-        for key in ("figure", "figure_model"):
-            if res[key] is not None:
-                plt.close(res[key])
+                display(png_output(to_png(res["figure_model"])))
         return res
 
     # auto_display off: the result dict is for callers (and tests), not for the Output widget

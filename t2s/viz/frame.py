@@ -14,8 +14,10 @@ import io
 import textwrap
 
 import numpy as np
+from matplotlib.colors import Normalize
 
 from ..geometry import box_corners, project_to_image, transform_points
+from .canvas import new_figure, to_png
 
 BEV_RANGE = (0.0, 51.2, -25.6, 25.6)  # x_min, x_max, y_min, y_max (m, LiDAR frame)
 CLASS_COLOURS = {
@@ -42,14 +44,13 @@ def frame_title(frame, radar_label=None, width=150) -> str:
 
 def draw_camera(ax, frame, sensors, max_lidar=40000, seed=0):
     """Image with projected points (coloured by depth) and projected 3D box edges."""
-    import matplotlib.pyplot as plt
     W, H = frame.image_size
     img = frame.image
     step = 2 if W > 1200 else 1  # display resolution is below the image's; keeps PNGs small
     ax.imshow(img[::step, ::step], extent=(0, W, H, 0), interpolation="bilinear")
     T = frame.calib_lidar.sensor_to_cam
     P2 = frame.calib_lidar.P2
-    norm = plt.Normalize(0.0, 50.0)
+    norm = Normalize(0.0, 50.0)
     sc = None
     clouds = []
     if "lidar" in sensors:
@@ -89,7 +90,6 @@ def draw_camera(ax, frame, sensors, max_lidar=40000, seed=0):
 
 def draw_bev(ax, frame, sensors, bev_range=BEV_RANGE, arrow_seconds=1.0):
     """BEV of LiDAR (grey by height) and radar (coloured by v_r compensated, with arrows)."""
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
     x0, x1, y0, y1 = bev_range
     ax.set_facecolor("white")
@@ -107,7 +107,7 @@ def draw_bev(ax, frame, sensors, bev_range=BEV_RANGE, arrow_seconds=1.0):
         # colour range: 95th percentile of |v_r| (at least 2 m/s) so a few outliers don't wash
         # out the rest; arrows keep their true length
         vmax = max(2.0, float(np.percentile(np.abs(r[:, 5]), 95)) if len(r) else 2.0)
-        norm = plt.Normalize(-vmax, vmax)
+        norm = Normalize(-vmax, vmax)
         # radial direction from the radar origin (in the LiDAR frame) to each point
         origin = _radar_origin_lidar(frame)
         ray = r[:, :2] - origin[:2]
@@ -154,9 +154,6 @@ def _radar_origin_lidar(frame) -> np.ndarray:
 def draw_frame(frame, sensors=("camera", "lidar", "radar"), bev_range=BEV_RANGE,
                width_px=1400, dpi=100):
     """Figure of ``frame``: camera view (when the camera is chosen and present) + BEV."""
-    import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
     sensors = tuple(sensors)
     with_cam = "camera" in sensors and frame.image_path is not None
     fig_w = width_px / dpi  # inches
@@ -166,7 +163,7 @@ def draw_frame(frame, sensors=("camera", "lidar", "radar"), bev_range=BEV_RANGE,
         cam_w = 0.60 * fig_w
         cam_h = cam_w * H / W
         fig_h = cam_h + title_h + 0.1
-        fig = plt.figure(figsize=(fig_w, fig_h), dpi=dpi)
+        fig = new_figure(figsize=(fig_w, fig_h), dpi=dpi)
         ax_cam = fig.add_axes((0.05 / fig_w, 0.05 / fig_h, cam_w / fig_w, cam_h / fig_h))
         side = min(cam_h - 0.55, fig_w - cam_w - 1.75)
         left = cam_w + 1.0
@@ -182,7 +179,7 @@ def draw_frame(frame, sensors=("camera", "lidar", "radar"), bev_range=BEV_RANGE,
         fig_w = 0.5 * fig_w
         side = fig_w - 1.9
         fig_h = side + title_h + 0.6
-        fig = plt.figure(figsize=(fig_w, fig_h), dpi=dpi)
+        fig = new_figure(figsize=(fig_w, fig_h), dpi=dpi)
         ax_bev = fig.add_axes((0.75 / fig_w, 0.45 / fig_h, side / fig_w, side / fig_h))
     sc = draw_bev(ax_bev, frame, sensors, bev_range)
     if sc is not None:
@@ -202,14 +199,10 @@ def save_png(fig, path, colours: int | None = 256) -> int:
 
     Returns the number of bytes written.
     """
-    import matplotlib.pyplot as plt
     from PIL import Image
 
     from ..io import atomic_write_bytes
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=fig.dpi, facecolor="white")
-    plt.close(fig)
-    data = buf.getvalue()
+    data = to_png(fig, tight=False)
     if colours:
         im = Image.open(io.BytesIO(data)).convert("RGB")
         im = im.quantize(colors=colours, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .plots import BEV_RANGE, _plt, cue_label
+from .canvas import subplots
+from .plots import BEV_RANGE, cue_label
 
 MOD_LABELS = {"camera": "camera", "lidar": "LiDAR", "radar": "radar"}
 
@@ -119,9 +120,8 @@ def _draw_boxes(ax, boxes, colour="w", lw=1.2):
 
 def plot_bev_responses(resp: dict, boxes=None, bev_range=BEV_RANGE, title=None):
     """One panel per map (own colour scale each, like the paper's figure), GT boxes on top."""
-    plt = _plt()
     names = list(resp)
-    fig, axes = plt.subplots(1, len(names), figsize=(2.9 * len(names), 3.3))
+    fig, axes = subplots(1, len(names), figsize=(2.9 * len(names), 3.3))
     x0, x1, y0, y1 = bev_range
     for ax, name in zip(np.atleast_1d(axes), names):
         h = np.asarray(resp[name])            # (ny, nx): rows +y, cols +x
@@ -171,8 +171,7 @@ def sampling_points(outputs, modality: str, queries, pc_range, index: int = 0):
 
 def plot_sampling(panels: dict, boxes=None, lidar=None, bev_range=BEV_RANGE, title=None):
     """``panels``: {name: (xy (K, 2), weights (K,))}, e.g. LRPS and MAFS side by side."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.8))
+    fig, axes = subplots(1, len(panels), figsize=(3.6 * len(panels), 3.8))
     for ax, (name, (xy, w)) in zip(np.atleast_1d(axes), panels.items()):
         if lidar is not None and len(lidar):
             ax.scatter(lidar[:, 1], lidar[:, 0], s=0.1, c="0.7", linewidths=0, rasterized=True)
@@ -203,10 +202,9 @@ def gates_by_prompt_type(gates, cues, modalities) -> dict:
 
 
 def plot_gates(by_type: dict, title="SPMA gates per prompt type"):
-    plt = _plt()
     groups = list(by_type)
     mods = list(next(iter(by_type.values()))) if by_type else []
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(groups) + 2), 3.2))
+    fig, ax = subplots(figsize=(max(5.0, 1.2 * len(groups) + 2), 3.2))
     w = 0.8 / max(1, len(mods))
     for j, m in enumerate(mods):
         ax.bar(np.arange(len(groups)) + j * w, [by_type[g][m] for g in groups], w,

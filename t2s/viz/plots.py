@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..sensors import MODALITIES
+from .canvas import subplots
 
 BEV_RANGE = (0.0, 51.2, -25.6, 25.6)   # x_min, x_max, y_min, y_max (m, LiDAR frame)
 CUE_NAMES = {"camera": "camera", "lidar": "LiDAR", "radar": "radar"}
@@ -40,13 +41,6 @@ HEATMAP_CLASSES = ("Pedestrian", "Car", "Cyclist", "truck")
 STOPWORDS = frozenset("""a an the of to in on at is are was be by and or with from for as it its
 that this which who whose than then there their them they he she his her near about into over
 under up down out off one two three m s""".split())
-
-
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-    return plt
 
 
 # --------------------------------------------------------------------------------------
@@ -131,9 +125,8 @@ def dataset_records(root, split=None, limit: int | None = None, radar="R5") -> d
 
 
 def plot_objects_per_class(classes) -> "Figure":
-    plt = _plt()
     c = Counter(classes).most_common()
-    fig, ax = plt.subplots(figsize=(6, 3))
+    fig, ax = subplots(figsize=(6, 3))
     ax.bar([k for k, _ in c], [v for _, v in c], color="#4c72b0")
     ax.set_ylabel("referred objects")
     ax.set_title(f"Referred objects per class ({sum(v for _, v in c)} in all)")
@@ -143,8 +136,7 @@ def plot_objects_per_class(classes) -> "Figure":
 
 
 def plot_prompt_lengths(stats: dict, paper=PAPER_PROMPT_WORDS) -> "Figure":
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3))
+    fig, ax = subplots(figsize=(6, 3))
     lengths = stats["lengths"]
     if lengths:
         ax.hist(lengths, bins=range(0, max(lengths) + 2), color="#55a868", edgecolor="white")
@@ -163,10 +155,9 @@ def plot_prompt_lengths(stats: dict, paper=PAPER_PROMPT_WORDS) -> "Figure":
 
 
 def plot_cue_distribution(dist: dict, paper=PAPER_CUES) -> "Figure":
-    plt = _plt()
     keys = list(dict.fromkeys([*dist, *(paper or {})]))
     x = np.arange(len(keys))
-    fig, ax = plt.subplots(figsize=(7, 3))
+    fig, ax = subplots(figsize=(7, 3))
     ax.bar(x - 0.2, [dist.get(k, 0.0) for k in keys], 0.4, label="this root", color="#4c72b0")
     if paper:
         ax.bar(x + 0.2, [paper.get(k, np.nan) for k in keys], 0.4, label="paper",
@@ -180,8 +171,7 @@ def plot_cue_distribution(dist: dict, paper=PAPER_CUES) -> "Figure":
 
 
 def plot_word_frequency(freqs) -> "Figure":
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, max(2.0, 0.22 * len(freqs) + 0.8)))
+    fig, ax = subplots(figsize=(6, max(2.0, 0.22 * len(freqs) + 0.8)))
     words = [w for w, _ in freqs][::-1]
     ax.barh(words, [c for _, c in freqs][::-1], color="#8172b3")
     ax.set_xlabel("occurrences")
@@ -194,10 +184,9 @@ def plot_word_frequency(freqs) -> "Figure":
 def plot_bev_heatmaps(xy_by_class: dict, classes=HEATMAP_CLASSES, bev_range=BEV_RANGE,
                       cell: float = 2.0) -> "Figure":
     """Paper's BEV location figure: one heatmap per class, forward (x) up, left (+y) left."""
-    plt = _plt()
     hists = bev_histograms({c: xy_by_class.get(c, []) for c in classes}, bev_range, cell)
     x0, x1, y0, y1 = bev_range
-    fig, axes = plt.subplots(1, len(classes), figsize=(3.0 * len(classes), 3.4))
+    fig, axes = subplots(1, len(classes), figsize=(3.0 * len(classes), 3.4))
     for ax, cls in zip(np.atleast_1d(axes), classes):
         h = hists[cls]  # (ny, nx): rows y, columns x -> show x up, y to the left
         im = ax.imshow(h.T[::-1, ::-1], extent=(y1, y0, x0, x1), cmap="magma",
@@ -245,9 +234,8 @@ def loss_series(records) -> dict:
 
 
 def plot_loss_curves(records) -> "Figure":
-    plt = _plt()
     series = loss_series(records)
-    fig, ax = plt.subplots(figsize=(6.5, 3.2))
+    fig, ax = subplots(figsize=(6.5, 3.2))
     for k, (s, v) in sorted(series.items(), key=lambda kv: kv[0] != "total"):
         ax.plot(s, v, lw=2.0 if k == "total" else 1.0, label=k)
     ax.set_xlabel("step")
@@ -385,11 +373,10 @@ def table_csv(head, body) -> str:
 
 def plot_accuracy_latency(rows, label_keys=("run",)) -> "Figure":
     """EAA mAP against latency (ms per frame) for every ok run (paper Fig. stat_figures a)."""
-    plt = _plt()
     pts = [(r, _num(r.get("latency_ms")), _num(r.get("EAA.mAP"))) for r in rows
            if r.get("status") == "ok"]
     pts = [p for p in pts if p[1] is not None and p[2] is not None]
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    fig, ax = subplots(figsize=(5.5, 3.5))
     for r, lat, ap in pts:
         ax.scatter(lat, ap, s=30)
         ax.annotate(" ".join(str(r.get(k)) for k in label_keys), (lat, ap), fontsize=7,
@@ -422,8 +409,7 @@ def cue_gains(rows, full: dict, baseline: dict, metric="mAP") -> dict:
 
 
 def plot_cue_gains(gains: dict, title="Gain by required cue (full - baseline)") -> "Figure":
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 3))
+    fig, ax = subplots(figsize=(6.5, 3))
     keys = list(gains)
     vals = [gains[k] if gains[k] is not None else 0.0 for k in keys]
     ax.bar(keys, vals, color=["#55a868" if v >= 0 else "#c44e52" for v in vals])
@@ -437,10 +423,9 @@ def plot_cue_gains(gains: dict, title="Gain by required cue (full - baseline)") 
 
 def plot_dropout(head, body) -> "Figure":
     """Bars of EAA mAP per inference sensor set, one group per run (paper Fig. b)."""
-    plt = _plt()
     runs = list(dict.fromkeys(b[0] for b in body))
     sets = list(dict.fromkeys(b[1] for b in body))
-    fig, ax = plt.subplots(figsize=(6.5, 3))
+    fig, ax = subplots(figsize=(6.5, 3))
     w = 0.8 / max(1, len(sets))
     for j, s in enumerate(sets):
         vals = [next((b[2] for b in body if b[0] == r and b[1] == s and b[2] is not None),
