@@ -4,6 +4,9 @@ A label line has 15 fields, or 16 with a score (REFERENCE.md §2):
 ``class truncated occluded alpha x1 y1 x2 y2 h w l x y z rot [score]``.
 In VoD ``truncated`` holds the moving flag (1 moving, 0 not) or a track id, so it is kept as a
 float and exposed as :attr:`Labels.moving` only through the reader's interpretation.
+Every line is checked for plausibility (:func:`labels_from_rows`: positive sizes, angles in
+range, known truncation / occlusion codes, one field count a file), so that a line missing a
+field is refused with ``file:line`` and the field instead of being read shifted.
 """
 from __future__ import annotations
 
@@ -57,15 +60,122 @@ class Labels:
                          for k in Labels.__dataclass_fields__})
 
 
-def parse_label_lines(lines, path="<labels>") -> Labels:
-    """Parse label lines; a malformed line raises DataError with file:line and the field."""
-    rows = []
+# Plausibility of a label line (every reader goes through :func:`labels_from_rows`).  A line
+# missing a middle field is still 15 fields long when it had a score: every later field moves
+# one place left, which these checks catch (a location read as a size, a rot read as z ...).
+LINE_FIELDS = (15, 16)
+OCCLUSION_CODES = (0, 1, 2, 3)  # KITTI: 0 visible .. 3 unknown; VoD uses 0, 1, 2
+ANGLE_TOL = 1e-3                # written angles are rounded to 6 decimals
+ROT_LIMIT = 2 * np.pi           # VoD's own rot reaches -4.7 (outside [-pi, pi], REFERENCE.md §2)
+ALPHA_LIMIT = np.pi             # alpha is wrapped to [-pi, pi] in VoD, KITTI and our writers
+ALPHA_MISMATCH = 0.1            # rad: VoD alpha is rot - atan2(x, z) exactly
+_alpha_warned: set = set()      # files warned about (a few, not one per frame of a data set)
+_ALPHA_WARN_FILES = 3
+
+
+def _layout_hint(n: int) -> str:
+    names = " ".join(LABEL_FIELDS[:15])
+    return f"expected 15 or 16 fields, found {n} (layout: {names} [score])"
+
+
+def _line_problem(name: str, tok: list, v: np.ndarray, zero_size_ok: bool):
+    """(field, message) of the first implausible field of one line (v: 15 values), or None."""
+    if name == "DontCare":  # KITTI's placeholders (-1, -10, -1000) are not boxes
+        return None
+    t, occ, alpha = v[0], v[1], v[2]
+    if t < 0 or (t > 1 and t != np.round(t)):
+        return "truncated", (f"is {tok[1]}: expected a truncation in [0, 1], VoD's moving flag "
+                             f"(0 or 1) or a track id (a whole number >= 0)")
+    if occ not in OCCLUSION_CODES:
+        return "occluded", f"is {tok[2]}: expected an occlusion code 0, 1, 2 or 3"
+    if abs(alpha) > ALPHA_LIMIT + ANGLE_TOL:
+        return "alpha", f"is {tok[3]}: outside [-pi, pi]"
+    if v[5] < v[3] - ANGLE_TOL:
+        return "x2", f"is {tok[6]}, left of x1 = {tok[4]}: the 2D box is inverted"
+    if v[6] < v[4] - ANGLE_TOL:
+        return "y2", f"is {tok[7]}, above y1 = {tok[5]}: the 2D box is inverted"
+    for j, key in ((7, "h"), (8, "w"), (9, "l")):
+        if v[j] < 0 or (v[j] == 0 and not zero_size_ok):
+            return key, f"is {tok[j + 1]}: box sizes (h, w, l) must be positive"
+    if abs(v[13]) > ROT_LIMIT + ANGLE_TOL:
+        return "rot", f"is {tok[14]}: outside [-2 pi, 2 pi]"
+    return None
+
+
+def labels_from_rows(rows, values, path="<labels>", zero_size_ok: bool = False,
+                     check_alpha: bool = False) -> Labels:
+    """Labels from parsed rows after the plausibility checks; the first bad line raises
+    :class:`DataError` with ``file:line`` and the field.
+
+    ``rows``: ``(line_number, tokens)`` per non-empty line (15 or 16 tokens); ``values``:
+    (N, 15) floats of the fields after the class, the score column 1.0 where absent.
+    Checks: sizes ``h, w, l > 0`` (``>= 0`` with ``zero_size_ok``, for prediction files whose
+    sizes are rounded to 6 decimals), ``alpha`` within [-pi, pi] and ``rot`` within
+    [-2 pi, 2 pi] (a 1e-3 tolerance), ``truncated`` in [0, 1] or a whole number >= 0 (VoD: the
+    moving flag or a track id), ``occluded`` one of 0-3, ``x1 <= x2`` and ``y1 <= y2``, and one
+    field count for the whole file.  ``DontCare`` lines are only checked for numbers.  With
+    ``check_alpha`` (VoD-layout roots, whose alpha is ``rot - atan2(x, z)`` exactly) a line
+    whose alpha disagrees by more than 0.1 rad gets a :class:`DataWarning`: a missing field
+    that leaves every value plausible shows there.
+    """
+    if not rows:
+        return Labels()
+    v = np.asarray(values, dtype=np.float64).reshape(len(rows), 15)
+    counts = [len(tok) for _, tok in rows]
+    usual = max(LINE_FIELDS, key=counts.count)
+    for (i, tok), vals, n in zip(rows, v, counts):
+        bad = _line_problem(tok[0], tok, vals, zero_size_ok)
+        if bad is not None:
+            hint = ""
+            if n != usual:
+                hint = (f" (this line has {n} fields, the file's other lines {usual}: a missing "
+                        f"or extra field shifts the ones after it)")
+            elif n == 15:
+                hint = " (15 fields: is one missing?)"
+            raise DataError(f"{path}:{i}: field '{bad[0]}' {bad[1]}{hint}")
+    odd = next(((i, n) for (i, _), n in zip(rows, counts) if n != usual), None)
+    if odd is not None:
+        k = next(i for (i, _), n in zip(rows, counts) if n == usual)
+        raise DataError(f"{path}:{odd[0]}: {odd[1]} fields, but line {k} has {usual}: a field is "
+                        f"missing or extra (every line of a file has the same layout)")
+    if check_alpha:
+        _check_alpha(rows, v, path)
+    names = np.array([tok[0] for _, tok in rows], dtype=object)
+    return Labels(name=names, truncated=v[:, 0], occluded=v[:, 1].astype(np.int64), alpha=v[:, 2],
+                  bbox=v[:, 3:7], dims_hwl=v[:, 7:10], loc=v[:, 10:13], rot=v[:, 13], score=v[:, 14])
+
+
+def _check_alpha(rows, v, path) -> None:
+    key = str(path)
+    if key in _alpha_warned or len(_alpha_warned) >= _ALPHA_WARN_FILES:
+        return
+    x, z = v[:, 10], v[:, 12]
+    expect = v[:, 13] - np.arctan2(x, z)
+    diff = np.abs((expect - v[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+    care = np.array([tok[0] != "DontCare" for _, tok in rows]) & (np.hypot(x, z) > 0.5)
+    bad = np.nonzero(care & (diff > ALPHA_MISMATCH))[0]
+    if len(bad):
+        j = int(bad[0])
+        _alpha_warned.add(key)
+        more = (" (further files are not reported)"
+                if len(_alpha_warned) >= _ALPHA_WARN_FILES else "")
+        warnings.warn(f"{path}:{rows[j][0]}: alpha {v[j, 2]:.4f} differs from rot - atan2(x, z) "
+                      f"= {(expect[j] + np.pi) % (2 * np.pi) - np.pi:.4f} by {diff[j]:.2f} rad: "
+                      f"is a field missing? (the line is read as it stands){more}",
+                      DataWarning, stacklevel=4)
+
+
+def parse_label_lines(lines, path="<labels>", zero_size_ok: bool = False,
+                      check_alpha: bool = False) -> Labels:
+    """Parse label lines; a malformed or implausible line raises DataError with file:line and
+    the field (checks: :func:`labels_from_rows`)."""
+    rows, values = [], []
     for i, line in enumerate(lines, start=1):
         parts = line.split()
         if not parts:
             continue
-        if len(parts) not in (15, 16):
-            raise DataError(f"{path}:{i}: expected 15 or 16 fields, found {len(parts)}")
+        if len(parts) not in LINE_FIELDS:
+            raise DataError(f"{path}:{i}: {_layout_hint(len(parts))}")
         vals = []
         for j, p in enumerate(parts[1:], start=1):
             try:
@@ -77,20 +187,17 @@ def parse_label_lines(lines, path="<labels>") -> Labels:
             vals.append(v)
         if len(vals) == 14:
             vals.append(1.0)
-        rows.append((parts[0], vals))
-    if not rows:
-        return Labels()
-    names = np.array([r[0] for r in rows], dtype=object)
-    v = np.array([r[1] for r in rows], dtype=np.float64)  # (N, 15)
-    return Labels(name=names, truncated=v[:, 0], occluded=v[:, 1].astype(np.int64), alpha=v[:, 2],
-                  bbox=v[:, 3:7], dims_hwl=v[:, 7:10], loc=v[:, 10:13], rot=v[:, 13], score=v[:, 14])
+        rows.append((i, parts))
+        values.append(vals)
+    return labels_from_rows(rows, values, path, zero_size_ok=zero_size_ok, check_alpha=check_alpha)
 
 
-def read_labels(path) -> Labels:
+def read_labels(path, zero_size_ok: bool = False, check_alpha: bool = False) -> Labels:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: label file is missing")
-    return parse_label_lines(path.read_text().splitlines(), path)
+    return parse_label_lines(path.read_text().splitlines(), path, zero_size_ok=zero_size_ok,
+                             check_alpha=check_alpha)
 
 
 def format_labels(labels: Labels, with_score: bool = False) -> str:

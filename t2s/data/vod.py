@@ -334,7 +334,7 @@ class VoDRoot:
                 return Labels(), False
             raise DataError(f"{self._expected(self.lidar_dir, split, 'label_2', fid, '.txt')}: "
                             f"label file is missing (only test frames may lack labels)")
-        return read_labels(p), True
+        return read_labels(p, check_alpha=True), True
 
     # ----------------------------------------------------------------- frame
     def frame(self, frame_id, split=None) -> Frame:
@@ -367,7 +367,7 @@ class VoDRoot:
         all_labels = all_boxes = objects = cues = meaning = None
         p = self._find_meta(split, "label_all", fid, ".txt")
         if p is not None:
-            all_labels = read_labels(p)
+            all_labels = read_labels(p, check_alpha=True)
             all_boxes = camera_labels_to_lidar_boxes(all_labels.loc, all_labels.dims_hwl,
                                                      all_labels.rot, T_lc)
         p = self._find_meta(split, "objects", fid, ".json")

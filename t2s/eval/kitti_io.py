@@ -29,7 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from ..data.calib import Calib
-from ..data.kitti import VOD_CLASSES, Labels, format_labels, parse_label_lines
+from ..data.kitti import VOD_CLASSES, Labels, format_labels, labels_from_rows, parse_label_lines
 from ..errors import DataError, DataWarning
 from ..geometry import alpha_from_rot, boxes_to_2d, lidar_boxes_to_camera_labels
 from ..io import atomic_write_text
@@ -106,33 +106,35 @@ def write_labels_file(folder, frame_id, labels: Labels, with_score: bool = False
 
 
 def _parse_fast(lines, path, need_score: bool) -> Labels:
-    """Bulk parse of label lines (numbers converted by numpy in one call).
+    """Bulk parse of label lines (numbers converted by numpy in one call), then the
+    plausibility checks of :func:`t2s.data.kitti.labels_from_rows`.
 
     Any irregularity (field count, a non-number, a non-finite value) falls back to
     :func:`t2s.data.kitti.parse_label_lines`, whose error names the file, line and field.
+    Prediction files may hold zero sizes (the writer rounds to 6 decimals); ground truth not.
     """
-    rows = [ln.split() for ln in lines]
-    rows = [r for r in rows if r]
+    zero_ok = need_score
     if need_score:
         for i, line in enumerate(lines, start=1):
             if len(line.split()) == 15:
                 raise DataError(f"{path}:{i}: prediction line has 15 fields: the 16th (score) "
-                                f"is needed to rank detections")
+                                f"is needed to rank detections (or another field is missing)")
+    rows = [(i, ln.split()) for i, ln in enumerate(lines, start=1)]
+    rows = [(i, r) for i, r in rows if r]
     if not rows:
         return Labels()
-    n = {len(r) for r in rows}
+    n = {len(r) for _, r in rows}
     if len(n) != 1 or n.pop() not in (15, 16):
-        return parse_label_lines(lines, path)
+        return parse_label_lines(lines, path, zero_size_ok=zero_ok)
     try:
-        v = np.array([r[1:] for r in rows], dtype=np.float64)  # (N, 14 or 15)
+        v = np.array([r[1:] for _, r in rows], dtype=np.float64)  # (N, 14 or 15)
     except ValueError:
-        return parse_label_lines(lines, path)
+        return parse_label_lines(lines, path, zero_size_ok=zero_ok)
     if not np.isfinite(v).all():
-        return parse_label_lines(lines, path)
-    score = v[:, 14] if v.shape[1] == 15 else np.ones(len(v))
-    return Labels(name=np.array([r[0] for r in rows], dtype=object), truncated=v[:, 0],
-                  occluded=v[:, 1].astype(np.int64), alpha=v[:, 2], bbox=v[:, 3:7],
-                  dims_hwl=v[:, 7:10], loc=v[:, 10:13], rot=v[:, 13], score=score)
+        return parse_label_lines(lines, path, zero_size_ok=zero_ok)
+    if v.shape[1] == 14:
+        v = np.concatenate([v, np.ones((len(v), 1))], axis=1)
+    return labels_from_rows(rows, v, path, zero_size_ok=zero_ok)
 
 
 def read_predictions(path) -> Labels:

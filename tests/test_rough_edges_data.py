@@ -1,0 +1,160 @@
+"""Rough edges a new user hits with data and evaluation (issue 14): label lines read shifted,
+the height rule of evaluate-kitti on a shrunk root, a synthetic root written with other
+parameters, small scene-split roots, empty prompts, failed runs leaving their --out folder,
+and a report in which no box passed the score threshold."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import vod_tmp
+from t2s.cli import main
+from t2s.data import kitti
+from t2s.data.kitti import LABEL_FIELDS, parse_label_lines, read_labels
+from t2s.data.vod import VoDRoot
+from t2s.errors import DataError, DataWarning
+
+REPO = Path(__file__).resolve().parents[1]
+LABEL = Path("lidar") / "training" / "label_2" / "00549.txt"
+
+
+def _drop(line: str, field: str) -> str:
+    parts = line.split()
+    del parts[LABEL_FIELDS.index(field)]
+    return " ".join(parts)
+
+
+def _set(line: str, field: str, value: str) -> str:
+    parts = line.split()
+    parts[LABEL_FIELDS.index(field)] = value
+    return " ".join(parts)
+
+
+@pytest.fixture(scope="module")
+def synth6(tmp_path_factory):
+    """A root written by ``t2s synth``: 6 frames, 2 a scene (3 scenes), image scale 0.25."""
+    out = tmp_path_factory.mktemp("rough") / "synth6"
+    subprocess.run([sys.executable, "-m", "t2s", "synth", str(out), "--frames", "6",
+                    "--frames-per-scene", "2", "--image-scale", "0.25", "--workers", "1",
+                    "--quiet"], check=True, cwd=REPO, capture_output=True)
+    return out
+
+
+@pytest.fixture
+def vod_copy(vod_example, tmp_path):
+    root = tmp_path / "vod"
+    shutil.copytree(vod_example, root, symlinks=True)
+    return root
+
+
+# -- 1. plausibility of label lines -------------------------------------------------------------
+def test_real_line_missing_h_is_refused_by_show(vod_copy, tmp_path, capsys):
+    p = vod_copy / LABEL
+    lines = p.read_text().splitlines()
+    lines[1] = _drop(lines[1], "h")   # 16 -> 15 fields: x = -4.75 is read as l
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"00549\.txt:2: field 'l' is -4\.75\d*: box sizes "
+                                        r"\(h, w, l\) must be positive \(this line has 15 fields"):
+        VoDRoot(vod_copy, radar="R1").frame("00549")
+    assert main(["show", str(vod_copy), "00549", "--out", str(tmp_path / "s.png")]) == 2
+    out = capsys.readouterr().out
+    assert out.startswith("error: ") and "00549.txt:2: field 'l'" in out
+    assert len(out.strip().splitlines()) == 1 and not (tmp_path / "s.png").exists()
+
+
+def test_line_missing_a_field_with_plausible_values_is_refused(vod_copy):
+    p = vod_copy / LABEL
+    lines = p.read_text().splitlines()
+    lines[0] = _drop(lines[0], "h")   # x = 2.83 > 0 moves into l: every value still plausible
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"00549\.txt:1: 15 fields, but line 2 has 16: a field "
+                                        r"is missing or extra"):
+        read_labels(p)
+
+
+def test_single_line_file_missing_a_field_warns_on_alpha(vod_copy, monkeypatch):
+    monkeypatch.setattr(kitti, "_alpha_warned", set())
+    p = vod_copy / LABEL
+    first = p.read_text().splitlines()[0]
+    p.write_text(_drop(first, "h") + "\n")   # no other line to compare with
+    with pytest.warns(DataWarning, match=r"00549\.txt:1: alpha -1\.7082 differs from "
+                                         r"rot - atan2\(x, z\)"):
+        VoDRoot(vod_copy, radar="R1").frame("00549")
+
+
+GOOD = ("Car 0 1 -1.5 10.0 20.0 110.0 90.0 1.5 1.8 4.2 2.0 1.6 12.0 -1.4 0.9")
+
+
+@pytest.mark.parametrize("field,value,why", [
+    ("h", "-1.5", r"field 'h' is -1\.5: box sizes \(h, w, l\) must be positive"),
+    ("w", "0", r"field 'w' is 0: box sizes"),
+    ("l", "nan", r"field 'l' is not finite"),
+    ("alpha", "3.5", r"field 'alpha' is 3\.5: outside \[-pi, pi\]"),
+    ("rot", "7.0", r"field 'rot' is 7\.0: outside \[-2 pi, 2 pi\]"),
+    ("occluded", "5", r"field 'occluded' is 5: expected an occlusion code 0, 1, 2 or 3"),
+    ("occluded", "1.5", r"field 'occluded' is 1\.5"),
+    ("truncated", "-1", r"field 'truncated' is -1: expected a truncation in \[0, 1\], VoD's "
+                        r"moving flag"),
+    ("truncated", "2.5", r"field 'truncated' is 2\.5"),
+    ("x2", "5.0", r"field 'x2' is 5\.0, left of x1 = 10\.0: the 2D box is inverted"),
+    ("y2", "5.0", r"field 'y2' is 5\.0, above y1 = 20\.0"),
+])
+def test_implausible_fields_name_file_line_and_field(field, value, why):
+    lines = [GOOD, _set(GOOD, field, value)]
+    with pytest.raises(DataError, match=r"^f\.txt:2: " + why):
+        parse_label_lines(lines, "f.txt")
+    from t2s.eval.kitti_io import _parse_fast  # the bulk reader of evaluate-kitti
+    with pytest.raises(DataError, match=r"^f\.txt:2: " + why):
+        _parse_fast(lines, "f.txt", need_score=False)
+    if value != "0":  # prediction files may hold sizes rounded to 0, nothing else
+        with pytest.raises(DataError, match=r"^f\.txt:2: " + why):
+            _parse_fast(lines, "f.txt", need_score=True)
+
+
+def test_plausible_lines_still_read():
+    lines = [GOOD,
+             _set(GOOD, "truncated", "0.35"),          # KITTI truncation
+             _set(GOOD, "truncated", "17"),            # a VoD track id
+             _set(GOOD, "rot", "-4.70"),               # VoD rot beyond -pi (REFERENCE.md §2)
+             _set(_set(GOOD, "alpha", "3.141593"), "occluded", "3"),   # rounded pi, unknown
+             "DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10 1"]
+    lab = parse_label_lines(lines, "f.txt")
+    assert len(lab) == 6 and list(lab.truncated[:3]) == [0.0, 0.35, 17.0]
+    with pytest.raises(DataError, match="box sizes"):
+        parse_label_lines([_set(GOOD, "h", "0.000000")], "f.txt")
+    from t2s.eval.kitti_io import _parse_fast
+    assert len(_parse_fast([_set(GOOD, "h", "0.000000")], "p.txt", need_score=True)) == 1
+    with pytest.raises(DataError, match=r"f\.txt:1: expected 15 or 16 fields, found 14 "
+                                        r"\(layout: class truncated occluded alpha .* rot \[score\]\)"):
+        parse_label_lines([_drop(GOOD, "h")[:-4]], "f.txt")
+
+
+def test_real_frames_and_a_fresh_synthetic_root_read_without_complaint(vod_example, synth6,
+                                                                     monkeypatch):
+    monkeypatch.setattr(kitti, "_alpha_warned", set())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for fid in ("00549", "01047"):
+            assert len(VoDRoot(vod_example, radar="R1").frame(fid).labels) > 10
+        root = VoDRoot(synth6)
+        for fid in root.ids:
+            f = root.frame(fid)
+            assert f.all_labels is not None and len(f.all_labels) >= len(f.labels)
+
+
+def test_evaluate_kitti_refuses_an_implausible_ground_truth_line(tmp_path, capsys):
+    gt, pred = tmp_path / "gt", tmp_path / "pred"
+    gt.mkdir()
+    pred.mkdir()
+    (gt / "00000.txt").write_text(GOOD + "\n" + _set(GOOD, "w", "-0.7") + "\n")
+    (pred / "00000.txt").write_text(GOOD + "\n")
+    assert main(["evaluate-kitti", str(gt), str(pred)]) == 2
+    out = capsys.readouterr().out
+    assert "00000.txt:2: field 'w' is -0.7: box sizes (h, w, l) must be positive" in out
