@@ -137,8 +137,8 @@ def test_evaluate_kitti_command_prints_table_and_writes_json(tmp_path, capsys):
     for word in ("EAA R11", "DCA R11", "Car 3D", "Pedestrian 3D", "Cyclist 3D", "mAP", "mAOS", "Car BEV"):
         assert word in text
     res = json.loads(out.read_text())
-    assert list(res) == ["EAA", "DCA"]
-    for region in res.values():
+    assert list(res) == ["EAA", "DCA", "height_rule"]
+    for region in (res["EAA"], res["DCA"]):
         assert list(region) == ["Car", "Pedestrian", "Cyclist", "mAP_3d_R11", "mAP_3d_R40",
                                 "mAOS_R11", "mAOS_R40"]
         for c in ("Car", "Pedestrian", "Cyclist"):

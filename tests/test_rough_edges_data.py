@@ -158,3 +158,32 @@ def test_evaluate_kitti_refuses_an_implausible_ground_truth_line(tmp_path, capsy
     assert main(["evaluate-kitti", str(gt), str(pred)]) == 2
     out = capsys.readouterr().out
     assert "00000.txt:2: field 'w' is -0.7: box sizes (h, w, l) must be positive" in out
+
+
+# -- 2. evaluate-kitti applies the height rule in the root's pixels ------------------------------
+def test_evaluate_kitti_reads_the_pixel_scale_of_the_root_holding_gt(synth6, tmp_path, capsys):
+    gt = synth6 / "lidar" / "training" / "label_all"   # every object: many small boxes
+    pred = tmp_path / "pred"
+    shutil.copytree(gt, pred)                           # ground truth as predictions (score 1)
+    assert main(["evaluate-kitti", str(gt), str(pred), "--json", str(tmp_path / "a.json")]) == 0
+    out = capsys.readouterr().out
+    assert ("height rule: 2D boxes under 10 px tall are ignored (VoD's 40 px x pixel scale 0.25 "
+            f"from {synth6 / 'synth.json'}") in out
+    auto = json.loads((tmp_path / "a.json").read_text())
+    assert auto["height_rule"] == {"min_height": 10.0, "pixel_scale": 0.25,
+                                   "source": str(synth6 / "synth.json")}
+    assert main(["evaluate-kitti", str(gt), str(pred), "--pixel-scale", "1",
+                 "--json", str(tmp_path / "b.json")]) == 0
+    assert "under 40 px tall are ignored (VoD's 40 px x --pixel-scale 1)" in capsys.readouterr().out
+    full = json.loads((tmp_path / "b.json").read_text())
+    assert auto["EAA"]["mAP_3d_R40"] > full["EAA"]["mAP_3d_R40"]   # more boxes count
+    assert main(["evaluate-kitti", str(gt), str(pred), "--min-height", "25"]) == 0
+    assert "under 25 px tall are ignored (--min-height)" in capsys.readouterr().out
+    assert main(["evaluate-kitti", str(gt), str(pred), "--min-height", "25",
+                 "--pixel-scale", "1"]) == 2
+    assert "error: give --min-height or --pixel-scale, not both" in capsys.readouterr().out
+    plain = tmp_path / "plain"                          # folders outside any root: VoD's 40 px
+    shutil.copytree(gt, plain)
+    assert main(["evaluate-kitti", str(plain), str(pred)]) == 0
+    assert "under 40 px tall are ignored (VoD's 40 px: no synth.json above GT_DIR" in \
+        capsys.readouterr().out

@@ -4,7 +4,10 @@ The VoD protocol (:mod:`t2s.eval.vod_protocol`) on two KITTI-format folders; pri
 (EAA and DCA rows: Car, Pedestrian, Cyclist 3D AP, mAP, mAOS, BEV AP) and optionally writes
 the JSON ``{"EAA": {"Car": {"3d_R11", "3d_R40", "bev_R11", "bev_R40", "2d_R11", "aos_R11",
 "aos_R40"}, "Pedestrian": {..}, "Cyclist": {..}, "mAP_3d_R11", "mAP_3d_R40", "mAOS_R11",
-"mAOS_R40"}, "DCA": {..}}`` (percentages).
+"mAOS_R40"}, "DCA": {..}, "height_rule": {"min_height", "pixel_scale", "source"}}``
+(percentages).  The 40 px height rule is applied in the label images' pixels: ``40 * S`` for
+a root whose ``synth.json`` records ``image_scale`` S (found above GT_DIR), or as set by
+``--pixel-scale`` / ``--min-height``; the output says which rule was applied.
 """
 from __future__ import annotations
 
@@ -25,10 +28,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frames", metavar="FILE", default=None,
                         help="evaluate only the frame ids listed in FILE (e.g. ImageSets/val.txt); "
                              "default: every ground-truth file")
-    parser.add_argument("--min-height", type=float, default=40.0,
-                        help="2D height rule in pixels of the label images (VoD: 40; a root "
-                             "shrunk by s, such as our synthetic benchmark at --image-scale s, "
-                             "keeps the same objects with 40*s)")
+    parser.add_argument("--min-height", type=float, default=None, metavar="PX",
+                        help="2D height rule in pixels of the label images (default: VoD's 40 "
+                             "times the pixel scale, see --pixel-scale)")
+    parser.add_argument("--pixel-scale", type=float, default=None, metavar="S",
+                        help="size of the label images relative to VoD's 1936x1216 camera; the "
+                             "height rule becomes 40*S px (default: the image_scale in the "
+                             "synth.json of the root holding GT_DIR, e.g. our synthetic "
+                             "benchmark at --image-scale S; 1 elsewhere)")
     parser.add_argument("--devkit-offset", type=float, default=0.0,
                         help="add this to the predictions' yaw and 2D box before the IoU, to "
                              "reproduce the vod-tudelft 1.0.3 package (its debug offset is 0.01)")
@@ -50,6 +57,49 @@ def format_table(res: dict, classes=CLASSES) -> str:
     return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows])
 
 
+def height_rule(gt_dir, min_height=None, pixel_scale=None) -> dict:
+    """The 2D height rule to apply: ``{"min_height" (px), "pixel_scale", "source"}``.
+
+    ``min_height`` (px) wins; else ``40 * pixel_scale``; else the pixel scale of the root that
+    holds ``gt_dir`` (``synth.json``, :func:`t2s.data.vod.read_pixel_scale`), 1.0 without one.
+    """
+    from ..data.vod import read_pixel_scale, root_of
+    from ..eval.vod_protocol import MIN_HEIGHT
+    if min_height is not None and pixel_scale is not None:
+        raise DataError("give --min-height or --pixel-scale, not both")
+    if min_height is not None:
+        if not min_height >= 0:
+            raise DataError(f"--min-height must be >= 0 pixels, got {min_height}")
+        return {"min_height": float(min_height), "pixel_scale": None, "source": "--min-height"}
+    if pixel_scale is not None:
+        if not pixel_scale > 0:
+            raise DataError(f"--pixel-scale must be > 0, got {pixel_scale}")
+        return {"min_height": MIN_HEIGHT * pixel_scale, "pixel_scale": float(pixel_scale),
+                "source": "--pixel-scale"}
+    root = root_of(gt_dir)
+    if root is not None and (root / "synth.json").is_file():
+        scale = read_pixel_scale(root)
+        return {"min_height": MIN_HEIGHT * scale, "pixel_scale": scale,
+                "source": str(root / "synth.json")}
+    return {"min_height": MIN_HEIGHT, "pixel_scale": 1.0, "source": "default"}
+
+
+def describe_height_rule(rule: dict) -> str:
+    """One line for the output, e.g. ``height rule: 2D boxes under 10 px are ignored (VoD's
+    40 px x pixel scale 0.25 from ROOT/synth.json)``."""
+    src, scale = rule["source"], rule["pixel_scale"]
+    if src == "--min-height":
+        why = "--min-height"
+    elif src == "--pixel-scale":
+        why = f"VoD's 40 px x --pixel-scale {scale:g}"
+    elif src == "default":
+        why = ("VoD's 40 px: no synth.json above GT_DIR, so full-resolution images; "
+               "--pixel-scale S for images shrunk by S")
+    else:
+        why = f"VoD's 40 px x pixel scale {scale:g} from {src}; --pixel-scale to override"
+    return f"height rule: 2D boxes under {rule['min_height']:g} px tall are ignored ({why})"
+
+
 def run(args) -> int:
     from ..eval.kitti_io import load_folders
     from ..eval.vod_protocol import evaluate_vod
@@ -62,6 +112,7 @@ def run(args) -> int:
             if not p.is_file():
                 raise DataError(f"{p}: frame list is missing")
             frames = [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+        rule = height_rule(args.gt_dir, args.min_height, args.pixel_scale)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             ids, gts, preds, missing = load_folders(args.gt_dir, args.pred_dir, frames=frames,
@@ -71,10 +122,12 @@ def run(args) -> int:
     except DataError as e:
         print(f"error: {e}")
         return 2
-    res = evaluate_vod(gts, preds, devkit_offset=args.devkit_offset, min_height=args.min_height)
+    res = evaluate_vod(gts, preds, devkit_offset=args.devkit_offset, min_height=rule["min_height"])
     print(f"{len(ids)} frames, {sum(map(len, gts))} ground-truth and {sum(map(len, preds))} "
           f"predicted boxes" + (f" ({len(missing)} frames without predictions)" if missing else ""))
+    print(describe_height_rule(rule))
     print(format_table(res))
+    res["height_rule"] = rule
     if args.json:
         atomic_write_json(args.json, res)
         print(f"wrote {args.json}")

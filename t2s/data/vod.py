@@ -155,6 +155,29 @@ def _read_json(path: Path):
         raise DataError(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
 
 
+def read_pixel_scale(root) -> float:
+    """Image size of a root relative to VoD's camera: ``image_scale`` of ``ROOT/synth.json``
+    (our synthetic benchmark), 1.0 without that file."""
+    meta = Path(root) / "synth.json"
+    if meta.is_file():
+        data = _read_json(meta)
+        scale = data.get("image_scale", 1.0) if isinstance(data, dict) else None
+        if not isinstance(scale, (int, float)) or not 0 < scale <= 1:
+            raise DataError(f"{meta}: image_scale must be a number in (0, 1], got {scale!r}")
+        return float(scale)
+    return 1.0
+
+
+def root_of(path, levels: int = 4) -> Path | None:
+    """The VoD-layout root (a folder holding ``lidar/``) that holds ``path`` (a label folder
+    such as ``ROOT/lidar/training/label_2``), looking up to ``levels`` folders up; or None."""
+    p = Path(path).absolute()
+    for cand in [p, *p.parents][:levels + 1]:
+        if (cand / "lidar").is_dir():
+            return cand
+    return None
+
+
 class VoDRoot:
     """Index of a VoD / Talk2Sensors root.  ``radar``: R1 | R3 | R5 | None (no radar)."""
 
@@ -197,13 +220,7 @@ class VoDRoot:
         return self._pixel_scale
 
     def _read_pixel_scale(self) -> float:
-        meta = self.root / "synth.json"
-        if meta.is_file():
-            scale = _read_json(meta).get("image_scale", 1.0)
-            if not isinstance(scale, (int, float)) or not 0 < scale <= 1:
-                raise DataError(f"{meta}: image_scale must be a number in (0, 1], got {scale!r}")
-            return float(scale)
-        return 1.0
+        return read_pixel_scale(self.root)
 
     # ----------------------------------------------------------------- index
     def _read_splits(self) -> dict:
