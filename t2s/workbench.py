@@ -36,17 +36,30 @@ def ensure_synthetic(root, frames: int, seed: int = 0, image_scale: float = 0.25
     A root written earlier with at least ``frames`` frames is kept with its own parameters
     (a bigger set serves a smaller request).
     """
+    from .data.synth.writer import SynthSpec, spec_params
     root = resolve(root)
     meta = synthetic_meta(root)
+    spec = SynthSpec(frames=frames, seed=seed, image_scale=image_scale)
     if meta and int(meta.get("frames", 0)) >= frames:
-        frames, seed = int(meta["frames"]), int(meta.get("seed", seed))
-        image_scale = float(meta.get("image_scale", image_scale))
+        spec = SynthSpec(frames=int(meta["frames"]), seed=int(meta.get("seed", seed)),
+                         image_scale=float(meta.get("image_scale", image_scale)),
+                         frames_per_scene=int(meta.get("frames_per_scene", spec.frames_per_scene)))
+    elif meta:  # the generator would refuse: say which parameters differ and the way out
+        want = spec_params(spec)
+        diff = [k for k in want if meta.get(k) != want[k]]
+        raise ValueError(
+            f"{root / 'synth.json'}: this root was written by `t2s synth` with "
+            f"{', '.join(f'{k} {meta.get(k)!r}' for k in diff)} (asked: "
+            f"{', '.join(f'{k} {want[k]!r}' for k in diff)}); set synthetic_frames = 0 to read "
+            f"the root as it is, or point data_root at an empty folder for a new set")
+    frames, seed, image_scale = spec.frames, spec.seed, spec.image_scale
     from .cli import main as cli_main
     log(f"[data] synthetic set: {frames} frames (seed {seed}, image scale {image_scale}) "
         f"in {root}")
     t0 = time.monotonic()
     argv = ["synth", str(root), "--frames", str(frames), "--seed", str(seed),
-            "--image-scale", str(image_scale)] + ([] if progress else ["--quiet"])
+            "--image-scale", str(image_scale), "--frames-per-scene", str(spec.frames_per_scene)
+            ] + ([] if progress else ["--quiet"])
     rc = cli_main(argv)
     if rc:
         raise RuntimeError(f"python -m t2s {' '.join(argv)} failed with exit status {rc}")

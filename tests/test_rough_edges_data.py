@@ -187,3 +187,25 @@ def test_evaluate_kitti_reads_the_pixel_scale_of_the_root_holding_gt(synth6, tmp
     assert main(["evaluate-kitti", str(plain), str(pred)]) == 0
     assert "under 40 px tall are ignored (VoD's 40 px: no synth.json above GT_DIR" in \
         capsys.readouterr().out
+
+
+# -- 3. a root made by `t2s synth` with other parameters --------------------------------------
+def test_notebook_data_root_names_the_differing_parameters_and_the_way_out(synth6):
+    from t2s import workbench as wb
+    logs = []
+    with pytest.raises(ValueError, match=r"synth\.json: this root was written by `t2s synth` "
+                                         r"with frames 6, frames_per_scene 2 \(asked: frames 30, "
+                                         r"frames_per_scene 10\); set synthetic_frames = 0 to "
+                                         r"read the root as it is"):
+        wb.data_root(synth6, 30, 0, 0.25, log=logs.append)   # notebook 01's defaults
+    assert wb.data_root(synth6, 0, 0, 0.25, log=logs.append) == synth6
+    # a bigger root serves a smaller request with its own parameters (frames per scene too)
+    assert wb.data_root(synth6, 4, 0, 0.25, log=logs.append) == synth6
+    assert json.loads((synth6 / "synth.json").read_text())["frames"] == 6
+
+
+def test_synth_command_names_the_differing_parameters(synth6, capsys):
+    with pytest.raises(SystemExit, match=r"other parameters \(frames: 6 written, 7 asked; "
+                                         r"image_scale: 0\.25 written, 0\.5 asked\)"):
+        main(["synth", str(synth6), "--frames", "7", "--frames-per-scene", "2",
+              "--image-scale", "0.5", "--quiet"])

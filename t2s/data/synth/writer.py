@@ -209,14 +209,21 @@ def write_frame(root: Path, data: dict, jpeg_quality: int = 90) -> None:
     atomic_write_json(lt / "prompt_meta" / f"{fid}.json", data["meta"])
 
 
+def spec_params(spec: SynthSpec) -> dict:
+    """What ``synth.json`` records for ``spec``."""
+    return {"generator": "t2s.data.synth", "version": VERSION} | asdict(spec)
+
+
 def _prepare_root(root: Path, spec: SynthSpec) -> None:
     root.mkdir(parents=True, exist_ok=True)
-    params = {"generator": "t2s.data.synth", "version": VERSION} | asdict(spec)
+    params = spec_params(spec)
     p = root / "synth.json"
     if p.exists():
         old = json.loads(p.read_text())
         if old != params:
-            raise ValueError(f"{p}: this root was written with other parameters ({old}); "
+            diff = "; ".join(f"{k}: {old.get(k)!r} written, {params.get(k)!r} asked"
+                             for k in params | old if old.get(k) != params.get(k))
+            raise ValueError(f"{p}: this root was written with other parameters ({diff}); "
                              f"write into an empty folder or use the same parameters to resume")
     else:
         atomic_write_json(p, params)
