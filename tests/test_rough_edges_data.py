@@ -209,3 +209,34 @@ def test_synth_command_names_the_differing_parameters(synth6, capsys):
                                          r"image_scale: 0\.25 written, 0\.5 asked\)"):
         main(["synth", str(synth6), "--frames", "7", "--frames-per-scene", "2",
               "--image-scale", "0.5", "--quiet"])
+
+
+# -- 4. small scene-split roots ---------------------------------------------------------------
+def test_small_scene_split_warns_once_naming_the_counts(synth6, monkeypatch):
+    from t2s.data import dataset as D
+    monkeypatch.setattr(D, "_small_split_warned", set())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(3):
+            D.GroundingDataset(synth6, "train", sensors="L")
+            D.GroundingDataset(synth6, "val", sensors="L")
+    msgs = [str(w.message) for w in caught if issubclass(w.category, DataWarning)]
+    assert msgs == [f"{synth6}: split 'train' holds 2 of 6 frames (33%; 59% nominal) because "
+                    f"the synthetic root is split by scene (2 frames a scene: train 2 frames / "
+                    f"1 scene, val 2 frames / 1 scene, test 2 frames / 1 scene); write more "
+                    f"frames or fewer a scene (t2s synth --frames N --frames-per-scene K)"]
+
+
+def test_roots_with_even_splits_do_not_warn(tmp_path, monkeypatch):
+    from t2s.data import dataset as D
+    monkeypatch.setattr(D, "_small_split_warned", set())
+    ids = [f"{i:05d}" for i in range(20)]
+    root = vod_tmp.write_root(tmp_path / "r", ids=ids, splits={"train": ids[:12], "val": ids[12:15],
+                                                                "test": ids[15:]})
+    (root / "synth.json").write_text(json.dumps({"frames": 20, "frames_per_scene": 1,
+                                                 "image_scale": 1.0}))
+    vod_root = VoDRoot(root, radar="R1")
+    assert [D.small_scene_split(vod_root, s) for s in ("train", "val", "test")] == [None] * 3
+    (root / "synth.json").unlink()          # not a synthetic root: nothing to say either
+    (root / "lidar" / "ImageSets" / "train.txt").write_text("00000\n")
+    assert D.small_scene_split(VoDRoot(root, radar="R1"), "train") is None

@@ -109,6 +109,54 @@ def _normalise(image_uint8: np.ndarray) -> torch.Tensor:
 
 
 # -- datasets ---------------------------------------------------------------------------------------
+_small_split_warned: set = set()
+
+
+def small_scene_split(vod_root, split: str) -> str | None:
+    """Why ``split`` of a synthetic root is small, in one line, or None.
+
+    Our synthetic roots deal whole scenes (``frames_per_scene`` consecutive frames, from
+    ``synth.json``) to train / val / test, so a root of few scenes gives splits far from their
+    59 / 15 / 26 % share; returned when the split holds under 3/4 of its share of the frames.
+    """
+    import json
+
+    from .synth.writer import SPLIT_FRACTIONS
+    meta = vod_root.root / "synth.json"
+    share = dict(SPLIT_FRACTIONS).get(split)
+    if share is None or not meta.is_file():
+        return None
+    try:
+        fps = int(json.loads(meta.read_text()).get("frames_per_scene") or 0)
+    except (ValueError, AttributeError, TypeError):
+        return None
+    total = sum(len(v) for v in vod_root.splits.values())
+    n = len(vod_root.splits.get(split, ()))
+    if fps <= 0 or not total or n >= 0.75 * share * total:
+        return None
+    scenes = lambda ids: len({int(i) // fps for i in ids})  # noqa: E731
+    counts = ", ".join(f"{k} {len(v)} frames / {scenes(v)} scene{'s' * (scenes(v) != 1)}"
+                       for k, v in vod_root.splits.items())
+    return (f"{vod_root.root}: split '{split}' holds {n} of {total} frames ({n / total:.0%}; "
+            f"{share:.0%} nominal) because the synthetic root is split by scene "
+            f"({fps} frames a scene: {counts}); write more frames or fewer a scene "
+            f"(t2s synth --frames N --frames-per-scene K)")
+
+
+def warn_small_scene_split(vod_root, split: str) -> None:
+    """:func:`small_scene_split` as a :class:`DataWarning`, once per root and split."""
+    key = (str(vod_root.root), split)
+    if key in _small_split_warned:
+        return
+    msg = small_scene_split(vod_root, split)
+    if msg:
+        import warnings
+
+        from ..errors import DataWarning
+        _small_split_warned.add(key)
+        warnings.warn(msg, DataWarning, stacklevel=3)
+
+
 class GroundingDataset(Dataset):
     """Frames of one split of a VoD-layout root -> sample dicts (see :func:`collate`).
 
@@ -135,6 +183,7 @@ class GroundingDataset(Dataset):
         self.ids = list(self.root.splits[split])
         if not self.ids:
             raise DataError(f"{root}: split {split!r} is empty")
+        warn_small_scene_split(self.root, split)
         self.point_range = tuple(float(v) for v in point_range)
         self.image_scale = float(image_scale)
         self.train = bool(train)
