@@ -99,9 +99,15 @@ def load_run(checkpoint, device: str = "cpu"):
 
 
 def with_prompt(frame, prompt: str | None):
-    """The same frame with another prompt (ground truth kept; cue tags dropped when changed)."""
+    """The same frame with another prompt (ground truth kept; cue tags dropped when changed).
+
+    ``None`` keeps the frame's own prompt; an empty or blank prompt is a ValueError.
+    """
     if prompt is None or prompt == frame.prompt:
         return frame
+    if not isinstance(prompt, str) or not prompt.strip():
+        raise ValueError(f"prompt for frame {frame.frame_id} is empty ({prompt!r}): type a "
+                         f"prompt, or pass None for the frame's own")
     return dataclasses.replace(frame, prompt=prompt, cues=None, meaning=None)
 
 

@@ -240,3 +240,26 @@ def test_roots_with_even_splits_do_not_warn(tmp_path, monkeypatch):
     (root / "synth.json").unlink()          # not a synthetic root: nothing to say either
     (root / "lidar" / "ImageSets" / "train.txt").write_text("00000\n")
     assert D.small_scene_split(VoDRoot(root, radar="R1"), "train") is None
+
+
+# -- 5. empty prompts ---------------------------------------------------------------------------
+def test_empty_prompt_file_is_an_error_naming_it(tmp_path, capsys):
+    root = vod_tmp.write_root(tmp_path / "r")
+    p = root / "lidar" / "training" / "prompt" / "00002.txt"
+    p.write_text("  \n\n")
+    vod = VoDRoot(root, radar="R1")
+    assert vod.frame("00001").prompt
+    with pytest.raises(DataError, match=rf"^{p}: prompt file is empty"):
+        vod.frame("00002")
+    assert main(["show", str(root), "00002", "--out", str(tmp_path / "s.png")]) == 2
+    assert f"error: {p}: prompt file is empty" in capsys.readouterr().out
+
+
+def test_typed_empty_prompt_is_a_value_error(tmp_path):
+    from t2s.workbench import with_prompt
+    frame = VoDRoot(vod_tmp.write_root(tmp_path / "r"), radar="R1").frame("00001")
+    for bad in ("", "   ", "\n"):
+        with pytest.raises(ValueError, match=r"prompt for frame 00001 is empty"):
+            with_prompt(frame, bad)
+    assert with_prompt(frame, None) is frame          # the explorer's empty box: the frame's own
+    assert with_prompt(frame, "the red car").prompt == "the red car"

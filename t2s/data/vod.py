@@ -339,7 +339,10 @@ class VoDRoot:
                 raise DataError(f"{self._expected(self.lidar_dir, split, 'prompt', fid, '.txt')}"
                                 f": prompt file is missing (the root has prompt/ folders)")
             return None
-        return p.read_text(encoding="utf-8").strip()
+        text = p.read_text(encoding="utf-8").strip()
+        if not text:
+            raise DataError(f"{p}: prompt file is empty (a prompt is one line of text)")
+        return text
 
     def read_referred_labels(self, frame_id, split=None) -> tuple[Labels, bool]:
         """(labels of the referred objects, has_labels) following the per-split policy."""
