@@ -35,7 +35,7 @@ from ..io import atomic_write_json, atomic_write_text
 from .checkpoint import load_checkpoint, load_model_state
 
 REPORT_KEYS = ("checkpoint", "step", "split", "frames", "sensors", "drop", "EAA", "DCA",
-               "grounding", "breakdown", "dropout", "dropout_by_sensor", "timing")
+               "grounding", "breakdown", "dropout", "dropout_by_sensor", "notes", "timing")
 
 
 def _eval_dataset(cfg: Config, split: str):
@@ -222,6 +222,8 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
     seconds = time.perf_counter() - t0
     write_kitti(recs, out_dir / "pred")
     main = score_records(recs)
+    from ..eval.notes import prediction_notes
+    notes = prediction_notes(recs, cfg.eval.score_threshold)
     dropout = {_drop_name(drop): summary_metrics(main)}
     # per dropped sensor, the breakdown pooled by needed sensor: does dropping the camera
     # hurt the prompts that need it more than the others?
@@ -236,6 +238,7 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
         d = tuple(drop) + (m,)
         r = predict(model, ds, cfg, drop=d, max_frames=max_frames, device=device)
         write_kitti(r, out_dir / f"pred_drop-{m}")
+        notes += prediction_notes(r, cfg.eval.score_threshold, what=f"with the {m} dropped")
         scores = score_records(r)
         dropout[_drop_name(d)] = summary_metrics(scores)
         dropout_by_sensor[_drop_name(d)] = scores["breakdown"].get("sensor", {})
@@ -244,7 +247,7 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
         "frames": len(recs), "sensors": cfg.model.sensors, "drop": list(drop),
         "EAA": main["EAA"], "DCA": main["DCA"], "grounding": main["grounding"],
         "breakdown": main["breakdown"], "dropout": dropout,
-        "dropout_by_sensor": dropout_by_sensor,
+        "dropout_by_sensor": dropout_by_sensor, "notes": notes,
         "timing": {"seconds": round(seconds, 3),
                    "frames_per_s": round(len(recs) / max(seconds, 1e-9), 3)},
     }
@@ -282,6 +285,7 @@ def report_markdown(r: dict) -> str:
     lines = [f"# Evaluation of `{Path(r['checkpoint']).name}` (step {r['step']})", "",
              f"Split `{r['split']}`, {r['frames']} frames, sensors {r['sensors']}"
              + (f", dropped: {', '.join(r['drop'])}" if r["drop"] else "") + ".", "",
+             *[f"**Note:** {n}.\n" for n in r.get("notes") or ()],
              "## VoD protocol (3D AP, %, R11 / R40)", "",
              "| region | Car | Pedestrian | Cyclist | mAP R11 | mAP R40 | mAOS R11 | mAOS R40 |",
              "|---|---|---|---|---|---|---|---|"]
