@@ -263,3 +263,139 @@ def test_typed_empty_prompt_is_a_value_error(tmp_path):
             with_prompt(frame, bad)
     assert with_prompt(frame, None) is frame          # the explorer's empty box: the frame's own
     assert with_prompt(frame, "the red car").prompt == "the red car"
+
+
+# -- 6. a failed run leaves its --out folder as it found it ------------------------------------
+@pytest.fixture(scope="module")
+def untrained_run(synth6, tmp_path_factory):
+    """A checkpoint of the untrained tiny model on ``synth6`` (no training needed)."""
+    from t2s.config import load_config
+    from t2s.engine.checkpoint import save_checkpoint
+    from t2s.models.tsformer import build_model
+    cfg = load_config("tiny", [f"data.root={synth6}", "model.text_encoder=small"])
+    run = tmp_path_factory.mktemp("rough_run") / "run"
+    save_checkpoint(run / "checkpoint", model=build_model(cfg.model), config=cfg.to_dict())
+    return run
+
+
+@pytest.fixture(scope="module")
+def broken_root(synth6, tmp_path_factory):
+    """``synth6`` with an implausible line in the label file of a val frame."""
+    root = tmp_path_factory.mktemp("rough_broken") / "root"
+    shutil.copytree(synth6, root, symlinks=True)
+    fid = (root / "lidar" / "ImageSets" / "val.txt").read_text().split()[0]
+    p = root / "lidar" / "training" / "label_2" / f"{fid}.txt"
+    p.write_text(_set(p.read_text().splitlines()[0], "h", "-1") + "\n")
+    return root
+
+
+def _siblings(folder: Path) -> list:
+    return sorted(p.name for p in folder.iterdir()) if folder.is_dir() else []
+
+
+def test_failed_evaluate_leaves_no_new_folder_and_no_half_written_report(
+        untrained_run, broken_root, synth6, tmp_path, capsys):
+    ckpt = str(untrained_run / "checkpoint")
+    bad = ["--set", f"data.root={broken_root}"]
+    out = tmp_path / "new" / "ev"
+    assert main(["evaluate", ckpt, "--out", str(out)] + bad) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]  # not tqdm's
+    assert len(err) == 1 and err[0].startswith("error: ") and "field 'h' is -1" in err[0]
+    assert not (tmp_path / "new").exists()
+    assert main(["evaluate", ckpt] + bad) == 2                 # default RUN_DIR/eval/val
+    assert not (untrained_run / "eval").exists()
+    # an existing folder: a failed run changes nothing in it
+    out = tmp_path / "ev"
+    out.mkdir()
+    (out / "mine.txt").write_text("kept")
+    assert main(["evaluate", ckpt, "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert _siblings(out) == ["mine.txt", "pred", "report.json", "report.md"]
+    before = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert main(["evaluate", ckpt, "--out", str(out), "--max-frames", "1"] + bad) == 2
+    assert {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()} == before
+    assert _siblings(tmp_path) == ["ev"]                      # no temporary folder left
+    assert main(["evaluate", ckpt, "--out", str(out), "--max-frames", "1"]) == 0
+    assert len(list((out / "pred").iterdir())) == 1            # pred/ replaced, not merged
+    assert (out / "mine.txt").read_text() == "kept"
+    assert main(["evaluate", ckpt]) == 0                       # the default folder
+    assert _siblings(untrained_run / "eval") == ["val"]
+    assert "wrote " + str(untrained_run / "eval" / "val") in capsys.readouterr().out
+
+
+def test_failed_synth_leaves_no_new_folder(tmp_path, monkeypatch, capsys):
+    from t2s.data.synth import writer
+    real = writer.generate_frame
+    calls = []
+
+    def flaky(spec, index, *a, **k):
+        calls.append(index)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(spec, index, *a, **k)
+
+    monkeypatch.setattr(writer, "generate_frame", lambda *a, **k: (_ for _ in ()).throw(
+        RuntimeError("simulated failure")))
+    out = tmp_path / "s"
+    with pytest.raises(RuntimeError, match="simulated"):
+        main(["synth", str(out), "--frames", "2", "--workers", "1", "--image-scale", "0.1",
+              "--quiet"])
+    assert not out.exists()
+    monkeypatch.setattr(writer, "generate_frame", flaky)
+    with pytest.raises(SystemExit, match=r"^interrupted: 1 of 3 frames written to .*; rerun "
+                                         r"the same command to finish$"):
+        main(["synth", str(out), "--frames", "3", "--workers", "1", "--image-scale", "0.1",
+              "--quiet"])
+    assert len(list((out / "lidar" / "training" / "prompt_meta").glob("*.json"))) == 1
+
+
+def test_output_folder_helpers(tmp_path):
+    from t2s.commands.outdir import removing_on_failure, staged_output
+    new = tmp_path / "a" / "run"
+    with pytest.raises(KeyboardInterrupt):
+        with removing_on_failure(new):
+            new.mkdir(parents=True)
+            (new / "log.jsonl").write_text("{}")
+            raise KeyboardInterrupt
+    assert not (tmp_path / "a").exists()
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError):
+        with removing_on_failure(old):
+            (old / "config.yaml").write_text("x")
+            raise ValueError("boom")
+    assert _siblings(old) == ["notes.txt"]
+    with pytest.raises(ValueError):
+        with removing_on_failure(new, keep=lambda p: (p / "checkpoint").exists()):
+            new.mkdir(parents=True)
+            (new / "checkpoint").write_text("weights")
+            raise ValueError("boom")
+    assert _siblings(new) == ["checkpoint"]
+    with pytest.raises(ValueError):
+        with staged_output(tmp_path / "b" / "ev") as st:
+            (st.path / "report.json").write_text("{}")
+            raise ValueError("boom")
+    assert not (tmp_path / "b").exists()
+    with staged_output(old) as st:
+        (st.path / "notes.txt").write_text("new")
+        (st.path / "pred").mkdir()
+    assert _siblings(old) == ["notes.txt", "pred"] and (old / "notes.txt").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "old"]
+
+
+# -- 7. no box passed the score threshold -------------------------------------------------------
+def test_report_says_when_no_box_passed_the_score_threshold(untrained_run, tmp_path, capsys):
+    ckpt = str(untrained_run / "checkpoint")
+    out = tmp_path / "ev"
+    assert main(["evaluate", ckpt, "--out", str(out), "--set", "eval.score_threshold=0.9999"]) == 0
+    printed = capsys.readouterr().out
+    note = "no predicted box passed the score threshold 0.9999 in 2 frames: every AP is 0"
+    rep = json.loads((out / "report.json").read_text())
+    assert len(rep["notes"]) == 1 and rep["notes"][0].startswith(note)
+    assert f"**Note:** {note}" in (out / "report.md").read_text()
+    assert f"note: {note}" in printed
+    assert all(p.read_text() == "" for p in (out / "pred").iterdir())
+    assert main(["evaluate", ckpt, "--out", str(out), "--set", "eval.score_threshold=0"]) == 0
+    assert "note:" not in capsys.readouterr().out
+    assert json.loads((out / "report.json").read_text())["notes"] == []

@@ -25,21 +25,37 @@ def add_arguments(p):
 
 def run(args) -> int:
     import sys
+    from pathlib import Path
 
     from ..config import ConfigError
-    from ..engine.checkpoint import CheckpointError
+    from ..engine.checkpoint import CheckpointError, resolve_checkpoint
     from ..engine.infer import evaluate_checkpoint
     from ..errors import DataError
+    from .outdir import staged_output
 
     try:
-        report = evaluate_checkpoint(args.checkpoint, split=args.split, drop=tuple(args.drop),
-                                     drop_each=args.drop_each, out_dir=args.out,
-                                     overrides=args.overrides, max_frames=args.max_frames,
-                                     device=args.device)
+        # written into a temporary folder, moved into place once complete (a failed run
+        # leaves no new folder and no half-written report); the default folder
+        # RUN_DIR/eval/<split>[_drop-<m>] is known once the split is
+        eval_dir = resolve_checkpoint(args.checkpoint).parent / "eval"
+        with staged_output(args.out or eval_dir / "report") as st:
+            report = evaluate_checkpoint(args.checkpoint, split=args.split, drop=tuple(args.drop),
+                                         drop_each=args.drop_each, out_dir=st.path,
+                                         overrides=args.overrides, max_frames=args.max_frames,
+                                         device=args.device)
+            if not args.out:
+                st.out = eval_dir / (report["split"]
+                                     + "".join(f"_drop-{m}" for m in report["drop"]))
+        out = st.out
     except (ConfigError, CheckpointError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from pathlib import Path
-    print((Path(report["out_dir"]) / "report.md").read_text())
-    print(f"wrote {report['out_dir']}/report.json, report.md and pred/")
+    except KeyboardInterrupt:
+        print(f"interrupted: nothing written to {args.out or 'the run folder'}", file=sys.stderr)
+        return 130
+    report["out_dir"] = str(out)
+    print((out / "report.md").read_text())
+    for note in report.get("notes") or ():
+        print(f"note: {note}")
+    print(f"wrote {out}/report.json, report.md and pred/")
     return 0

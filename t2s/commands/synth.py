@@ -23,7 +23,10 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from ..data.synth.writer import SynthSpec, write_root
+    from .outdir import removing_on_failure
     if args.frames < 1:
         raise SystemExit("--frames must be at least 1")
     if args.frames > 99999:
@@ -33,10 +36,19 @@ def run(args) -> int:
     spec = SynthSpec(frames=args.frames, seed=args.seed, image_scale=args.image_scale,
                      frames_per_scene=args.frames_per_scene)
     t0 = time.time()
+    done = lambda root: sorted((root / "lidar" / "training" / "prompt_meta").glob("*.json"))  # noqa: E731
     try:
-        st = write_root(args.out, spec, workers=args.workers, progress=not args.quiet)
+        # a failure before any frame is complete leaves no new folder (nor new entries in an
+        # existing one); finished frames stay, for a rerun to resume from
+        with removing_on_failure(args.out, keep=lambda root: bool(done(root))):
+            st = write_root(args.out, spec, workers=args.workers, progress=not args.quiet)
     except ValueError as e:
         raise SystemExit(str(e))
+    except KeyboardInterrupt:
+        n = len(done(Path(args.out))) if Path(args.out).is_dir() else 0
+        raise SystemExit(f"interrupted: {n} of {args.frames} frames written to {args.out}; "
+                         f"rerun the same command to finish" if n else
+                         f"interrupted: nothing written to {args.out}") from None
     dt = time.time() - t0
     n = max(st["written"], 1)
     print(f"wrote {st['written']} frames ({st['skipped']} already present) to {args.out} in "

@@ -1,0 +1,113 @@
+"""Output folders of the commands that a failed run leaves as it found them.
+
+* :func:`staged_output` (``evaluate``): the command writes into a temporary sibling of its
+  output folder; on success each entry written there (``pred/``, ``report.json`` ...)
+  replaces the entry of that name in the output folder, on failure the temporary folder is
+  removed, so neither a new folder nor a half-written report is left behind.  Entries of
+  the output folder that the run does not write are kept (``--out`` may be any folder).
+* :func:`removing_on_failure` (``train``, ``synth``): the command writes in place; on failure
+  what this run added at the top of the folder (the folder itself when the run created it)
+  is removed, unless ``keep(folder)`` says it holds something worth keeping (a checkpoint,
+  finished frames to resume from).
+
+Both act on any exception, KeyboardInterrupt included, and re-raise it.  Under ``torchrun``
+only rank 0 removes anything.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def _missing_parents(path: Path) -> list:
+    """``path`` and its parents that do not exist yet, deepest first."""
+    out = []
+    for p in [path, *path.parents]:
+        if p.exists():
+            break
+        out.append(p)
+    return out
+
+
+def _remove_empty(dirs) -> None:
+    for d in dirs:  # deepest first
+        try:
+            d.rmdir()
+        except OSError:
+            break
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def _is_main_rank() -> bool:
+    return int(os.environ.get("RANK", "0") or 0) == 0
+
+
+class Staging:
+    """``path``: the temporary folder to write into; ``out``: where its entries go on success
+    (may be set inside the ``with`` block, to a folder beside the first one)."""
+
+    def __init__(self, path: Path, out: Path):
+        self.path, self.out = path, out
+
+
+@contextmanager
+def staged_output(out):
+    """Yield a :class:`Staging` beside ``out``; move its entries into ``staging.out`` on success."""
+    out = Path(out)
+    created = _missing_parents(out.parent)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    st = Staging(Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-")), out)
+    try:
+        yield st
+    except BaseException:
+        shutil.rmtree(st.path, ignore_errors=True)
+        _remove_empty(created)
+        raise
+    commit_staged(st.path, st.out)
+
+
+def commit_staged(tmp, out) -> None:
+    """Move the entries of ``tmp`` into ``out`` (replacing same-named ones), remove ``tmp``."""
+    tmp, out = Path(tmp), Path(out)
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    for entry in sorted(tmp.iterdir()):
+        target = out / entry.name
+        old = None
+        if target.exists() or target.is_symlink():
+            old = tmp.with_name(f"{tmp.name}.old-{entry.name}")
+            os.replace(target, old)
+        os.replace(entry, target)
+        if old is not None:
+            _remove(old)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextmanager
+def removing_on_failure(out, keep=None):
+    """On an exception, remove what this run added to ``out`` unless ``keep(out)``."""
+    out = Path(out)
+    created = _missing_parents(out)
+    before = None if created else {p.name for p in out.iterdir()} if out.is_dir() else set()
+    try:
+        yield out
+    except BaseException:
+        if _is_main_rank() and out.is_dir() and not (keep is not None and keep(out)):
+            if created:
+                shutil.rmtree(out, ignore_errors=True)
+                _remove_empty(created[1:])
+            else:
+                for p in list(out.iterdir()):
+                    if p.name not in before:
+                        _remove(p)
+        raise
