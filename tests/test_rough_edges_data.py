@@ -132,7 +132,8 @@ def test_plausible_lines_still_read():
     from t2s.eval.kitti_io import _parse_fast
     assert len(_parse_fast([_set(GOOD, "h", "0.000000")], "p.txt", need_score=True)) == 1
     with pytest.raises(DataError, match=r"f\.txt:1: expected 15 or 16 fields, found 14 "
-                                        r"\(layout: class truncated occluded alpha .* rot \[score\]\)"):
+                                        r"\(layout: class truncated occluded alpha .* rot "
+                                        r"\[score\]\)"):
         parse_label_lines([_drop(GOOD, "h")[:-4]], "f.txt")
 
 

@@ -25,7 +25,6 @@ def add_arguments(p):
 
 def run(args) -> int:
     import sys
-    from pathlib import Path
 
     from ..config import ConfigError
     from ..engine.checkpoint import CheckpointError, resolve_checkpoint

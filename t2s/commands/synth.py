@@ -36,7 +36,10 @@ def run(args) -> int:
     spec = SynthSpec(frames=args.frames, seed=args.seed, image_scale=args.image_scale,
                      frames_per_scene=args.frames_per_scene)
     t0 = time.time()
-    done = lambda root: sorted((root / "lidar" / "training" / "prompt_meta").glob("*.json"))  # noqa: E731
+
+    def done(root):  # finished frames (their prompt_meta file is written last)
+        return sorted((root / "lidar" / "training" / "prompt_meta").glob("*.json"))
+
     try:
         # a failure before any frame is complete leaves no new folder (nor new entries in an
         # existing one); finished frames stay, for a rerun to resume from

@@ -29,7 +29,8 @@ from typing import Sequence
 import numpy as np
 
 from ..data.calib import Calib
-from ..data.kitti import VOD_CLASSES, Labels, format_labels, labels_from_rows, parse_label_lines
+from ..data.kitti import (VOD_CLASSES, Labels, format_labels, labels_from_rows,
+                          parse_label_lines)
 from ..errors import DataError, DataWarning
 from ..geometry import alpha_from_rot, boxes_to_2d, lidar_boxes_to_camera_labels
 from ..io import atomic_write_text
