@@ -11,6 +11,14 @@ Conventions (the usual ones of Deformable-DETR style code):
 Each location is turned into a ``grid_sample`` grid by ``2 * loc - 1`` and read with bilinear
 interpolation, zeros padding and ``align_corners=False`` (so x = 0 is the left edge of the first
 pixel and x = 1 the right edge of the last one).  Locations outside [0, 1] read zeros.
+
+:func:`ms_deform_attn_maps` is the same attention with the value projection folded in, read
+straight off the encoder maps: bilinear sampling is linear, so sampling the maps and then
+projecting the (attention-weighted) samples equals projecting every map position and sampling
+the projected values -- but only ``B * Hh * Nq * L * P`` samples are projected instead of all
+``B * S`` positions, and no flattened copy of the maps is made.  The projection's bias is
+weighted by the in-range part of each bilinear kernel (zeros padding reads 0 outside the map,
+so a sample next to the border sees only part of the bias).
 """
 from __future__ import annotations
 
@@ -52,6 +60,47 @@ def ms_deform_attn(value: torch.Tensor, spatial_shapes, sampling_locations: torc
     w = attention_weights.transpose(1, 2).reshape(b * hh, 1, nq, nl * npt)
     out = (sampled * w).sum(-1)                                         # (B*Hh, Dh, Nq)
     return out.view(b, hh * dh, nq).transpose(1, 2).contiguous()        # (B, Nq, Hh*Dh)
+
+
+def ms_deform_attn_maps(maps: list[torch.Tensor], weight: torch.Tensor, bias: torch.Tensor | None,
+                        sampling_locations: torch.Tensor, attention_weights: torch.Tensor
+                        ) -> torch.Tensor:
+    """``ms_deform_attn(Linear(weight, bias)(flatten_maps(maps)) viewed as heads, ...)``,
+    computed by sampling ``maps`` first and projecting the samples (module docstring).
+
+    maps: list of L (B, C, H_l, W_l); weight (Hh * Dh, C) and bias (Hh * Dh,) of the value
+    projection; sampling_locations (B, Nq, Hh, L, P, 2); attention_weights (B, Nq, Hh, L, P)
+    -> (B, Nq, Hh * Dh), heads major as in :func:`ms_deform_attn`.
+    """
+    b, nq, hh, nl, npt, _ = sampling_locations.shape
+    if nl != len(maps):
+        raise ValueError(f"sampling_locations has {nl} levels, got {len(maps)} maps")
+    cin = maps[0].shape[1]
+    if weight.shape[1] != cin or weight.shape[0] % hh:
+        raise ValueError(f"value projection {tuple(weight.shape)} does not fit {cin} map channels "
+                         f"and {hh} heads")
+    dh = weight.shape[0] // hh
+    # one layout change of the small per-query tensors: (L, B, Hh * Nq, P, ...)
+    grids = (2.0 * sampling_locations - 1.0).permute(3, 0, 2, 1, 4, 5).reshape(nl, b, hh * nq, npt, 2)
+    attn = attention_weights.permute(3, 0, 2, 1, 4).reshape(nl, b, 1, hh * nq, npt)
+    z = None                                        # (B, C, Hh * Nq): weighted raw samples
+    for lvl, m in enumerate(maps):
+        s = F.grid_sample(m, grids[lvl].to(m.dtype), mode="bilinear", padding_mode="zeros",
+                          align_corners=False)      # (B, C, Hh * Nq, P)
+        zl = (s * attn[lvl]).sum(-1)
+        z = zl if z is None else z + zl
+    wh = weight.view(hh, dh, cin)
+    out = torch.matmul(z.view(b, cin, hh, nq).permute(0, 2, 3, 1), wh.transpose(1, 2))  # (B,Hh,Nq,Dh)
+    if bias is not None:
+        u = None                                    # (B, Hh * Nq): weighted in-range kernel mass
+        for lvl, m in enumerate(maps):
+            ones = m.new_ones(1, 1, m.shape[-2], m.shape[-1])
+            k = F.grid_sample(ones, grids[lvl].to(m.dtype).reshape(1, b * hh * nq, npt, 2),
+                              mode="bilinear", padding_mode="zeros", align_corners=False)
+            ul = (k.view(b, 1, hh * nq, npt) * attn[lvl]).sum(-1).view(b, hh * nq)
+            u = ul if u is None else u + ul
+        out = out + u.view(b, hh, nq, 1) * bias.view(1, hh, 1, dh)
+    return out.permute(0, 2, 1, 3).reshape(b, nq, hh * dh)
 
 
 def init_circle_offsets(linear: nn.Linear, heads: int, levels: int, points: int) -> None:

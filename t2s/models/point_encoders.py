@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from .backbones import FPN
 
 __all__ = ["PAPER_POINT_RANGE", "Voxels", "voxelize", "grid_size", "scatter_mean", "scatter_max",
-           "PillarFeatureNet", "PillarScatter", "BEVBackbone", "LidarEncoder", "RadarEncoder",
+           "PillarFeatureNet", "PillarScatter", "sparse_conv2d", "BEVBackbone", "LidarEncoder", "RadarEncoder",
            "build_lidar_encoder", "build_radar_encoder"]
 
 #: The paper's point range ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (LiDAR frame, metres).
@@ -245,12 +245,55 @@ class PillarScatter(nn.Module):
         self.nx, self.ny = nx, ny
 
     def forward(self, feats: torch.Tensor, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
-        if coords.numel() and int(coords[:, 1].max()) > 0:
-            raise ValueError("PillarScatter takes pillars (one z cell); got voxels with iz > 0")
+        _check_pillars(coords)
         flat = (coords[:, 0] * self.ny + coords[:, 2]) * self.nx + coords[:, 3]  # (P,)
-        canvas = feats.new_zeros(feats.shape[1], batch_size * self.ny * self.nx)  # channel-first: cheap copy
-        canvas = canvas.index_copy(1, flat, feats.t())
-        return canvas.view(-1, batch_size, self.ny, self.nx).transpose(0, 1)  # (B, C, ny, nx)
+        # one row of C values per cell (channels-last memory): pillars are copied as whole rows
+        # and the convolutions that follow read this layout without a conversion
+        canvas = feats.new_zeros(batch_size * self.ny * self.nx, feats.shape[1])
+        canvas.index_copy_(0, flat, feats)
+        return canvas.view(batch_size, self.ny, self.nx, -1).permute(0, 3, 1, 2)  # (B, C, ny, nx)
+
+
+def _check_pillars(coords: torch.Tensor) -> None:
+    if coords.numel() and int(coords[:, 1].max()) > 0:
+        raise ValueError("PillarScatter takes pillars (one z cell); got voxels with iz > 0")
+
+
+def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny: int, nx: int,
+                  weight: torch.Tensor, bias: torch.Tensor | None = None, stride: int = 1,
+                  padding: int | None = None) -> torch.Tensor:
+    """``conv2d(PillarScatter(feats, coords), weight, bias, stride, padding)`` without the canvas.
+
+    ``feats (P, Cin)`` of the pillars at ``coords (P, 4) [b, 0, iy, ix]`` (distinct cells) on a
+    ``ny x nx`` grid; ``weight (Cout, Cin, k, k)``; zero padding ``padding`` (default ``k // 2``).
+    Every empty cell of the canvas is zero, so each output cell is the sum over the pillars
+    in its window of ``weight[:, :, dy, dx] @ feats[p]``: that sum is formed by scattering each
+    pillar's ``k * k`` products into the output (``index_add_``), which costs ``P * k * k``
+    products instead of one per output cell and tap. Returns the dense ``(B, Cout, Ho, Wo)``
+    output (channels-last memory), equal to the dense convolution up to float rounding.
+    """
+    _check_pillars(coords)
+    cout, cin, kh, kw = weight.shape
+    if feats.shape[1] != cin:
+        raise ValueError(f"pillar features have {feats.shape[1]} channels, the kernel {cin}")
+    pad = kh // 2 if padding is None else int(padding)
+    ho, wo = (ny + 2 * pad - kh) // stride + 1, (nx + 2 * pad - kw) // stride + 1
+    out = feats.new_zeros(batch_size * ho * wo, cout)
+    b, iy, ix = coords[:, 0], coords[:, 2], coords[:, 3]
+    for dy in range(kh):
+        for dx in range(kw):
+            # output row oy reads input row oy * stride + dy - pad
+            ty, tx = iy + (pad - dy), ix + (pad - dx)
+            ok = (ty >= 0) & (tx >= 0) & (ty < ho * stride) & (tx < wo * stride)
+            if stride > 1:
+                ok &= (ty % stride == 0) & (tx % stride == 0)
+            sel = ok.nonzero().squeeze(1)
+            if not len(sel):
+                continue
+            tgt = (b[sel] * ho + ty[sel] // stride) * wo + tx[sel] // stride
+            out.index_add_(0, tgt, feats[sel] @ weight[:, :, dy, dx].t())
+    out = out.view(batch_size, ho, wo, cout).permute(0, 3, 1, 2)
+    return out if bias is None else out + bias.view(1, -1, 1, 1)
 
 
 def _conv_bn_relu(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
@@ -281,6 +324,21 @@ class BEVBackbone(nn.Module):
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         outs = []
         for stage in self.stages:
+            x = stage(x)
+            outs.append(x)
+        return outs
+
+    def forward_pillars(self, feats: torch.Tensor, coords: torch.Tensor, batch_size: int,
+                        ny: int, nx: int) -> list[torch.Tensor]:
+        """``forward(PillarScatter(ny=ny, nx=nx)(feats, coords, batch_size))``, with the first
+        convolution computed from the pillars (:func:`sparse_conv2d`; no dense canvas)."""
+        first = self.stages[0][0]                       # conv, BN, ReLU
+        conv = first[0]
+        x = sparse_conv2d(feats, coords, batch_size, ny, nx, conv.weight, conv.bias,
+                          conv.stride[0], conv.padding[0])
+        x = self.stages[0][1:](first[1:](x))
+        outs = [x]
+        for stage in self.stages[1:]:
             x = stage(x)
             outs.append(x)
         return outs
@@ -324,7 +382,13 @@ class LidarEncoder(nn.Module):
         return self.scatter(self.pfn(v), v.coords, v.batch_size)
 
     def forward(self, points: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        return self.neck(self.bev(self.bev_canvas(points)))
+        """``neck(bev(bev_canvas(points)))``; the canvas is never built (first BEV convolution
+        from the pillars, :meth:`BEVBackbone.forward_pillars`)."""
+        dev = self.pfn.linears[0].weight.device
+        v = voxelize([p.to(dev, torch.float32) for p in points], self.point_range, self.voxel_size,
+                     max_points=self.max_points)
+        return self.neck(self.bev.forward_pillars(self.pfn(v), v.coords, v.batch_size,
+                                                  self.ny, self.nx))
 
 
 class RadarEncoder(nn.Module):
@@ -365,9 +429,12 @@ class RadarEncoder(nn.Module):
         dev = self.pfn.linears[0].weight.device
         v = voxelize([p.to(dev, torch.float32) for p in points], self.point_range, self.voxel_size,
                      max_points=self.max_points)
-        x = self.scatter(self.pfn(v), v.coords, v.batch_size)  # (B, 64, ny, nx)
-        if self.proj is not None:
-            x = self.proj(x)
+        if self.proj is not None:  # proj(PillarScatter(...)), its convolution from the pillars
+            conv = self.proj[0]
+            x = self.proj[1:](sparse_conv2d(self.pfn(v), v.coords, v.batch_size, self.ny, self.nx,
+                                            conv.weight, conv.bias))
+        else:
+            x = self.scatter(self.pfn(v), v.coords, v.batch_size)  # (B, 64, ny, nx)
         outs = [x]
         for conv in self.extra:
             outs.append(conv(outs[-1]))

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .deform_attn import flatten_maps, init_circle_offsets, level_normalizer, ms_deform_attn
+from .deform_attn import flatten_maps, init_circle_offsets, level_normalizer, ms_deform_attn_maps
 from .registry import Registry, parse_spec
 
 SAMPLERS = Registry("sampler")
@@ -52,7 +52,8 @@ class SamplerContext:
     cache: dict = field(default_factory=dict)  # per-forward scratch (flattened maps)
 
     def flat(self, modality: str):
-        """(B, S, C) flattened maps and their shapes, computed once per forward."""
+        """(B, S, C) flattened maps and their shapes, computed once per forward (the samplers
+        read ``feats`` directly; this is the layout of :func:`ms_deform_attn`)."""
         if modality not in self.cache:
             self.cache[modality] = flatten_maps(self.feats[modality])
         return self.cache[modality]
@@ -119,12 +120,14 @@ class DeformBranch(nn.Module):
             nn.init.xavier_uniform_(lin.weight)
             nn.init.zeros_(lin.bias)
 
-    def forward(self, query, anchor, flat, shapes, visible=None, gate=None, gate_mode=None):
+    def forward(self, query, anchor, maps, visible=None, gate=None, gate_mode=None):
+        """``maps``: the modality's L maps (B, C, H_l, W_l); the value projection V_m is
+        applied to the samples (:func:`ms_deform_attn_maps`, equal to projecting the maps)."""
         b, nq, _ = query.shape
         hh, nl, npt = self.heads, self.levels, self.points
-        if len(shapes) != nl:
-            raise ValueError(f"sampler built for {nl} feature levels got {len(shapes)} maps")
-        value = self.value_proj(flat).view(b, flat.shape[1], hh, self.dim // hh)  # (B,S,Hh,Dh)
+        if len(maps) != nl:
+            raise ValueError(f"sampler built for {nl} feature levels got {len(maps)} maps")
+        shapes = [(int(m.shape[-2]), int(m.shape[-1])) for m in maps]
         delta = self.offsets(query).view(b, nq, hh, nl, npt, 2)          # pixels of each level
         raw = self.weights(query).view(b, nq, hh, nl * npt)              # A_m  (B,Nq,Hh,L*P)
         if gate is not None and gate_mode == "before":
@@ -135,7 +138,8 @@ class DeformBranch(nn.Module):
         attn = attn.view(b, nq, hh, nl, npt)                             # A~_m
         omega = level_normalizer(shapes, query.device, query.dtype)      # (L, 2) as (W, H)
         loc = anchor[:, :, None, None, None, :] + delta / omega[None, None, None, :, None, :]
-        out = self.out_proj(ms_deform_attn(value, shapes, loc, attn))    # O_m (B, Nq, C), Eq. 7
+        out = self.out_proj(ms_deform_attn_maps(maps, self.value_proj.weight, self.value_proj.bias,
+                                                loc, attn))               # O_m (B, Nq, C), Eq. 7
         if visible is not None:
             out = out * visible.unsqueeze(-1).to(out)
         return out, loc, attn
@@ -239,8 +243,7 @@ class LRPS(_Sampler):
         for m in ctx.feats:
             gate = self.modulation(query, ctx.text_global, m) if self.modulate else None
             anchor, visible = anchor_2d(m, ref, ctx)
-            flat, shapes = ctx.flat(m)
-            out, loc, attn = self.branches[m](query, anchor, flat, shapes,
+            out, loc, attn = self.branches[m](query, anchor, ctx.feats[m],
                                               visible if m == "camera" else None,
                                               gate, self.gate_mode)
             outs[m] = out
@@ -268,8 +271,7 @@ class MAFS(_Sampler):
             if m == "camera":
                 out, loc, w = self.branches[m](query, anchor, ctx.feats[m], visible)
             else:
-                flat, shapes = ctx.flat(m)
-                out, loc, w = self.branches[m](query, anchor, flat, shapes)
+                out, loc, w = self.branches[m](query, anchor, ctx.feats[m])
             outs[m] = out
             info[m] = {"locations": loc, "weights": w, "gate": None, "visible": visible}
         return outs, info

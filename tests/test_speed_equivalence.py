@@ -1,0 +1,236 @@
+"""The training speed-ups compute what the code before them computed.
+
+Each rewritten computation is compared with a frozen copy of the code it replaced (the
+``old_*`` functions below, as they were in revision 7de488b), on tiny shapes: outputs and
+gradients to the stated tolerance (float64: 1e-10; float32: 1e-5 relative), plus
+``torch.autograd.gradcheck`` of the rewritten deformable attention in float64.
+"""
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn.functional as F
+
+from t2s.models.point_encoders import (LidarEncoder, RadarEncoder, sparse_conv2d, voxelize)
+from t2s.models.deform_attn import flatten_maps, ms_deform_attn, ms_deform_attn_maps
+from t2s.models.samplers import DeformBranch, SamplerContext, anchor_2d, build_sampler
+
+F64 = dict(rtol=1e-10, atol=1e-10)
+F32 = dict(rtol=1e-5, atol=1e-5)
+
+
+# -- frozen reference code (7de488b) ----------------------------------------------------------
+def old_deform_branch(br: DeformBranch, query, anchor, maps, visible=None, gate=None,
+                      gate_mode=None):
+    """DeformBranch.forward of 7de488b: project every map position, then sample."""
+    flat, shapes = flatten_maps(maps)
+    b, nq, _ = query.shape
+    hh, nl, npt = br.heads, br.levels, br.points
+    value = br.value_proj(flat).view(b, flat.shape[1], hh, br.dim // hh)
+    delta = br.offsets(query).view(b, nq, hh, nl, npt, 2)
+    raw = br.weights(query).view(b, nq, hh, nl * npt)
+    if gate is not None and gate_mode == "before":
+        raw = raw * gate[:, :, None, None]
+    attn = raw.softmax(-1)
+    if gate is not None and gate_mode == "after":
+        attn = attn * gate[:, :, None, None]
+    attn = attn.view(b, nq, hh, nl, npt)
+    omega = torch.tensor([[w, h] for h, w in shapes], dtype=query.dtype)
+    loc = anchor[:, :, None, None, None, :] + delta / omega[None, None, None, :, None, :]
+    out = br.out_proj(ms_deform_attn(value, shapes, loc, attn))
+    if visible is not None:
+        out = out * visible.unsqueeze(-1).to(out)
+    return out, loc, attn
+
+
+def old_pillar_scatter(feats, coords, batch_size, ny, nx):
+    """PillarScatter.forward of 7de488b (channel-first canvas)."""
+    flat = (coords[:, 0] * ny + coords[:, 2]) * nx + coords[:, 3]
+    canvas = feats.new_zeros(feats.shape[1], batch_size * ny * nx)
+    canvas = canvas.index_copy(1, flat, feats.t())
+    return canvas.view(-1, batch_size, ny, nx).transpose(0, 1)
+
+
+def old_lidar_forward(enc: LidarEncoder, points):
+    v = voxelize(points, enc.point_range, enc.voxel_size, max_points=enc.max_points)
+    return enc.neck(enc.bev(old_pillar_scatter(enc.pfn(v), v.coords, v.batch_size, enc.ny, enc.nx)))
+
+
+def old_radar_forward(enc: RadarEncoder, points):
+    v = voxelize(points, enc.point_range, enc.voxel_size, max_points=enc.max_points)
+    x = old_pillar_scatter(enc.pfn(v), v.coords, v.batch_size, enc.ny, enc.nx)
+    if enc.proj is not None:
+        x = enc.proj(x)
+    outs = [x]
+    for conv in enc.extra:
+        outs.append(conv(outs[-1]))
+    return outs
+
+
+# -- helpers -----------------------------------------------------------------------------------
+def _maps(shapes, b, c, dtype, seed=0, grad=False):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(b, c, h, w, generator=g, dtype=dtype).requires_grad_(grad)
+            for h, w in shapes]
+
+
+def _locs(b, nq, hh, nl, npt, dtype, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    loc = torch.rand(b, nq, hh, nl, npt, 2, generator=g, dtype=dtype) * 1.4 - 0.2  # some outside
+    w = torch.rand(b, nq, hh, nl, npt, generator=g, dtype=dtype)
+    return loc, w / w.sum((-1, -2), keepdim=True)
+
+
+# -- deformable attention: sample, then project ------------------------------------------------
+def test_sample_then_project_equals_project_then_sample_float64():
+    shapes, b, c, hh, nq, npt = [(5, 7), (3, 4), (1, 2)], 2, 6, 3, 4, 3
+    maps = _maps(shapes, b, c, torch.float64)
+    loc, attn = _locs(b, nq, hh, len(shapes), npt, torch.float64)
+    g = torch.Generator().manual_seed(2)
+    weight = torch.randn(c, c, generator=g, dtype=torch.float64)
+    bias = torch.randn(c, generator=g, dtype=torch.float64)        # non-zero: border handling
+    flat, _ = flatten_maps(maps)
+    value = (flat @ weight.T + bias).view(b, -1, hh, c // hh)
+    expect = ms_deform_attn(value, shapes, loc, attn)
+    got = ms_deform_attn_maps(maps, weight, bias, loc, attn)
+    assert got.shape == (b, nq, c)
+    torch.testing.assert_close(got, expect, **F64)
+    torch.testing.assert_close(ms_deform_attn_maps(maps, weight, None, loc, attn),
+                               ms_deform_attn((flat @ weight.T).view(b, -1, hh, c // hh),
+                                              shapes, loc, attn), **F64)
+
+
+def test_sample_then_project_gradcheck():
+    shapes, b, c, hh, nq, npt = [(4, 5), (2, 3)], 1, 4, 2, 2, 2
+    maps = _maps(shapes, b, c, torch.float64, grad=True)
+    loc, attn = _locs(b, nq, hh, len(shapes), npt, torch.float64)
+    g = torch.Generator().manual_seed(3)
+    weight = torch.randn(c, c, generator=g, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(c, generator=g, dtype=torch.float64, requires_grad=True)
+    loc.requires_grad_(True)
+    attn.requires_grad_(True)
+
+    def fn(m0, m1, w, bb, lc, a):
+        return ms_deform_attn_maps([m0, m1], w, bb, lc, a)
+
+    assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc, attn), eps=1e-6, atol=1e-6)
+
+
+def test_deform_branch_equals_old_code_float32_with_gradients():
+    torch.manual_seed(0)
+    shapes, b, c, hh, nq, npt = [(9, 11), (5, 6), (3, 3)], 2, 16, 4, 5, 3
+    for gate_mode, visible in [("before", None), ("after", True), (None, None)]:
+        br = DeformBranch(c, hh, len(shapes), npt)
+        with torch.no_grad():                         # away from the zero / circle init
+            for p in br.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+        maps = _maps(shapes, b, c, torch.float32, grad=True)
+        query = torch.randn(b, nq, c, requires_grad=True)
+        anchor = torch.rand(b, nq, 2)
+        gate = torch.rand(b, nq) if gate_mode else None
+        vis = (torch.rand(b, nq) > 0.3) if visible else None
+        new = br(query, anchor, maps, vis, gate, gate_mode)
+        old = old_deform_branch(br, query, anchor, maps, vis, gate, gate_mode)
+        for x, y in zip(new, old):
+            torch.testing.assert_close(x, y, **F32)
+        probe = torch.randn_like(new[0])
+        inputs = [query, *maps, *br.parameters()]
+        g_new = torch.autograd.grad((new[0] * probe).sum(), inputs)
+        g_old = torch.autograd.grad((old[0] * probe).sum(), inputs)
+        for x, y in zip(g_new, g_old):
+            torch.testing.assert_close(x, y, **F32)
+
+
+def test_lrps_and_mafs_outputs_equal_old_branches():
+    mods, levels = ("camera", "lidar", "radar"), {"camera": 2, "lidar": 2, "radar": 1}
+    torch.manual_seed(4)
+    g = torch.Generator().manual_seed(0)
+    shapes = {"camera": [(8, 12), (4, 6)], "lidar": [(10, 10), (5, 5)], "radar": [(12, 12)]}
+    cam = torch.tensor([[24.0, -24.0, 0, 0], [16.0, 0, -16.0, 0], [1.0, 0, 0, 0], [0, 0, 0, 1]])
+    ctx = SamplerContext(feats={m: _maps(shapes[m], 2, 16, torch.float32, seed=i)
+                                for i, m in enumerate(mods)},
+                         pc_range=torch.tensor([0.0, -25.6, -3.0, 51.2, 25.6, 2.0]),
+                         text_global=torch.randn(2, 16, generator=g),
+                         lidar2img=cam[None].repeat(2, 1, 1), image_hw=(32, 48))
+    query, ref = torch.randn(2, 6, 16), torch.rand(2, 6, 3)
+    ref[:, :, 0] = 0.3
+    for spec in ("lrps", "mafs"):
+        s = build_sampler(spec, mods, 16, 4, 3, levels)
+        with torch.no_grad():
+            for p in s.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+        outs, info = s(query, ref, ctx)
+        for m in mods:
+            br = s.branches[m]
+            if not isinstance(br, DeformBranch):
+                continue
+            anchor, visible = anchor_2d(m, ref, ctx)
+            gate = s.modulation(query, ctx.text_global, m) if spec == "lrps" else None
+            old = old_deform_branch(br, query, anchor, ctx.feats[m],
+                                    visible if (m == "camera" and spec == "lrps") else None,
+                                    gate, "before" if gate is not None else None)
+            torch.testing.assert_close(outs[m], old[0], **F32)
+            torch.testing.assert_close(info[m]["locations"], old[1], **F32)
+
+
+# -- pillar encoders: first convolution from the pillars --------------------------------------
+def _pillars(b, ny, nx, n, c, dtype, seed=5):
+    g = torch.Generator().manual_seed(seed)
+    cells = torch.randperm(b * ny * nx, generator=g)[:n]          # distinct cells
+    coords = torch.stack([cells // (ny * nx), torch.zeros_like(cells), (cells // nx) % ny,
+                          cells % nx], 1)
+    return torch.randn(n, c, generator=g, dtype=dtype), coords
+
+
+def test_sparse_conv_equals_dense_conv_of_the_canvas():
+    b, ny, nx, cin, cout = 2, 9, 7, 5, 4
+    g = torch.Generator().manual_seed(6)
+    for k, stride, pad, n in [(3, 1, 1, 30), (3, 2, 1, 40), (1, 1, 0, 20), (5, 1, 2, 25),
+                              (3, 2, 1, 2 * 9 * 7)]:              # the last: every cell occupied
+        feats, coords = _pillars(b, ny, nx, n, cin, torch.float64)
+        feats.requires_grad_(True)
+        w = torch.randn(cout, cin, k, k, generator=g, dtype=torch.float64, requires_grad=True)
+        bias = torch.randn(cout, generator=g, dtype=torch.float64, requires_grad=True)
+        dense = F.conv2d(old_pillar_scatter(feats, coords, b, ny, nx), w, bias, stride, pad)
+        sparse = sparse_conv2d(feats, coords, b, ny, nx, w, bias, stride, pad)
+        assert sparse.shape == dense.shape
+        torch.testing.assert_close(sparse, dense, **F64)
+        probe = torch.randn_like(dense)
+        gd = torch.autograd.grad((dense * probe).sum(), (feats, w, bias))
+        gs = torch.autograd.grad((sparse * probe).sum(), (feats, w, bias))
+        for x, y in zip(gs, gd):
+            torch.testing.assert_close(x, y, **F64)
+
+
+def _cloud(n, f, seed):
+    g = torch.Generator().manual_seed(seed)
+    lo, span = torch.tensor([0.0, -6.4, -3.0]), torch.tensor([12.8, 12.8, 5.0])
+    return torch.cat([torch.rand(n, 3, generator=g) * span + lo,
+                      torch.rand(n, f - 3, generator=g)], 1)
+
+
+def test_lidar_and_radar_encoders_equal_old_code():
+    pr = (0.0, -6.4, -3.0, 12.8, 6.4, 2.0)
+    torch.manual_seed(7)
+    lidar = LidarEncoder(pr, (0.4, 0.4), bev_channels=(8, 16), bev_blocks=(1, 2),
+                         bev_strides=(2, 2), out_channels=8, num_levels=3)
+    radar = RadarEncoder(pr, (0.8, 0.8), out_channels=8, num_levels=2)
+    for enc, f, old in [(lidar, 4, old_lidar_forward), (radar, 7, old_radar_forward)]:
+        enc.train()
+        points = [_cloud(300, f, 1), _cloud(120, f, 2)]
+        twin = copy.deepcopy(enc)                    # same weights and BN statistics
+        new = enc(points)
+        ref = old(twin, points)
+        assert len(new) == len(ref)
+        for x, y in zip(new, ref):
+            torch.testing.assert_close(x, y, **F32)
+        for x, y in zip(enc.buffers(), twin.buffers()):   # BN running statistics
+            torch.testing.assert_close(x, y, **F32)
+        probes = [torch.randn_like(x) for x in ref]
+        g_new = torch.autograd.grad(sum((x * p).sum() for x, p in zip(new, probes)),
+                                    list(enc.parameters()))
+        g_ref = torch.autograd.grad(sum((x * p).sum() for x, p in zip(ref, probes)),
+                                    list(twin.parameters()))
+        for x, y in zip(g_new, g_ref):
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
