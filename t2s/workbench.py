@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .data.vod import with_prompt  # noqa: F401  (notebooks call wb.with_prompt)
 from .notebook_params import resolve
 
 
@@ -98,19 +99,6 @@ def load_run(checkpoint, device: str = "cpu"):
     return model, cfg
 
 
-def with_prompt(frame, prompt: str | None):
-    """The same frame with another prompt (ground truth kept; cue tags dropped when changed).
-
-    ``None`` keeps the frame's own prompt; an empty or blank prompt is a ValueError.
-    """
-    if prompt is None or prompt == frame.prompt:
-        return frame
-    if not isinstance(prompt, str) or not prompt.strip():
-        raise ValueError(f"prompt for frame {frame.frame_id} is empty ({prompt!r}): type a "
-                         f"prompt, or pass None for the frame's own")
-    return dataclasses.replace(frame, prompt=prompt, cues=None, meaning=None)
-
-
 def frame_batch(frame, cfg) -> dict:
     """A one-frame batch for the model of ``cfg`` (no flip; range filter as in evaluation)."""
     from .data.dataset import collate, make_sample
@@ -132,6 +120,41 @@ def predict(model, cfg, batch, drop=()) -> tuple[dict, list]:
     kw = postprocess_kwargs(cfg)
     dets = postprocess(out, batch["prompts"], **kw)
     return out, dets
+
+
+class RunPredictor:
+    """A run folder or checkpoint as the callable the explorer draws from (loaded on first
+    use): ``predictor(frame, sensors) -> dict(outputs, detections, modalities, point_range,
+    dropped)``; a sensor set the model cannot run on is a ValueError with the reason."""
+
+    def __init__(self, checkpoint, device: str = "cpu"):
+        self.checkpoint, self.device = checkpoint, device
+        self._loaded = None
+
+    @property
+    def model(self):
+        return self._load()[0]
+
+    @property
+    def cfg(self):
+        return self._load()[1]
+
+    def _load(self):
+        if self._loaded is None:
+            self._loaded = load_run(self.checkpoint, self.device)
+        return self._loaded
+
+    def __call__(self, frame, sensors: str) -> dict:
+        model, cfg = self._load()
+        drop = drop_for(sensors, model.modalities)
+        out, dets = predict(model, cfg, frame_batch(frame, cfg), drop)
+        return {"outputs": out, "detections": dets[0], "modalities": tuple(model.modalities),
+                "point_range": tuple(cfg.model.point_range), "dropped": drop}
+
+
+def predictors(checkpoints: dict, device: str = "cpu") -> dict:
+    """``{name: run folder or checkpoint}`` -> ``{name: RunPredictor}`` for the explorer."""
+    return {name: RunPredictor(path, device) for name, path in checkpoints.items()}
 
 
 def postprocess_kwargs(cfg) -> dict:

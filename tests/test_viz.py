@@ -220,7 +220,8 @@ def tiny_checkpoint(tmp_path_factory, vod_example):
 def test_explorer_callbacks_headless(vod_example, tiny_checkpoint):
     pytest.importorskip("ipywidgets")
     from t2s.viz.explorer import NO_MODEL, Explorer, build_explorer
-    ex = Explorer(vod_example, {"tiny": str(tiny_checkpoint)}, radar="R1")
+    from t2s.workbench import predictors
+    ex = Explorer(vod_example, predictors({"tiny": str(tiny_checkpoint)}), radar="R1")
     w = build_explorer(ex, display_figures=False)
     frame_w, prompt_w, ckpt_w, sensors_w = w.children[:4]
     r = w.result

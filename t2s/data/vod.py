@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -429,3 +429,16 @@ def best_radar(root) -> str | None:
         if (root / RADAR_FOLDERS[key] / "training" / "velodyne").is_dir():
             return key
     return None
+
+
+def with_prompt(frame: Frame, prompt: str | None) -> Frame:
+    """The same frame with another prompt (ground truth kept; cue tags dropped when changed).
+
+    ``None`` keeps the frame's own prompt; an empty or blank prompt is a ValueError.
+    """
+    if prompt is None or prompt == frame.prompt:
+        return frame
+    if not isinstance(prompt, str) or not prompt.strip():
+        raise ValueError(f"prompt for frame {frame.frame_id} is empty ({prompt!r}): type a "
+                         f"prompt, or pass None for the frame's own")
+    return replace(frame, prompt=prompt, cues=None, meaning=None)

@@ -11,38 +11,45 @@ tested headless: build the ``interactive``, set a child widget's value, read ``.
 from __future__ import annotations
 
 import numpy as np
+from matplotlib.patches import Polygon
 
+from ..data.vod import VoDRoot, with_prompt
+from ..geometry import box_corners, project_to_image, transform_points
+from ..notebook_params import resolve
+from ..sensors import parse_sensors
 from .canvas import png_output, subplots, to_png
+from .frame import EDGES, draw_frame
+from .heatmaps import _bev_axes, _draw_boxes, sampling_points, top_queries
+from .scene3d import display_plotly, frame_geometries, to_plotly
 
 NO_MODEL = "(ground truth only)"
 SENSOR_SETS = ("C+L+R5", "L+R5", "C+L", "C+R5", "L", "C", "R5")
 
 
 class Explorer:
-    """State of the explorer: a data root and named checkpoints (models load on first use)."""
+    """State of the explorer: a data root and named predictors.
 
-    def __init__(self, root, checkpoints: dict | None = None, radar: str = "R5",
-                 device: str = "cpu", top_k: int = 3):
-        from ..data.vod import VoDRoot
-        from ..notebook_params import resolve
-        self.root = VoDRoot(resolve(root), radar=radar)
-        self.checkpoints = dict(checkpoints or {})
-        self.device, self.top_k = device, top_k
-        self._models: dict = {}
+    ``predictors``: ``{name: callable(frame, sensors) -> dict}`` returning ``outputs`` (the
+    model's output dict), ``detections`` (one frame's ``{boxes, scores, labels}``),
+    ``modalities`` (the model's), ``point_range`` and ``dropped``; raising ValueError when it
+    cannot run on ``sensors``. :func:`t2s.workbench.predictors` makes them from run folders;
+    the explorer never loads a model itself.
+    """
+
+    def __init__(self, root, predictors: dict | None = None, radar: str = "R5",
+                 top_k: int = 3):
+        self.root = root if isinstance(root, VoDRoot) else VoDRoot(resolve(root), radar=radar)
+        self.predictors = dict(predictors or {})
+        self.top_k = top_k
 
     @property
     def frame_ids(self) -> list:
         return list(self.root.ids)
 
-    def model(self, name: str):
-        if name in (None, "", NO_MODEL):
-            return None, None
-        if name not in self.checkpoints:
-            raise KeyError(f"unknown checkpoint {name!r}; known: {sorted(self.checkpoints)}")
-        if name not in self._models:
-            from ..workbench import load_run
-            self._models[name] = load_run(self.checkpoints[name], self.device)
-        return self._models[name]
+    @property
+    def checkpoints(self) -> list:
+        """The names offered in the model menu."""
+        return list(self.predictors)
 
     def view(self, frame_id, prompt: str = "", checkpoint: str = NO_MODEL,
              sensors: str = "C+L+R5") -> dict:
@@ -53,61 +60,49 @@ class Explorer:
         or None, "figure" (matplotlib: image + BEV), "figure_3d" (plotly), "figure_model"
         (gates + sampling points, or None), "message"}``.
         """
-        from ..sensors import parse_sensors
-        from ..workbench import drop_for, frame_batch, predict, with_prompt
-        from .scene3d import frame_geometries, to_plotly
         frame = with_prompt(self.root.frame(frame_id), prompt.strip() or None)
         mods = parse_sensors(sensors)[0]
-        model, cfg = self.model(checkpoint)
         res = {"frame": frame, "prompt": frame.prompt, "sensors": sensors, "detections": None,
                "gates": None, "sampling": None, "figure_model": None, "message": ""}
-        out = None
-        if model is not None:
+        pred = None
+        if checkpoint not in (None, "", NO_MODEL):
+            if checkpoint not in self.predictors:
+                raise KeyError(f"unknown model {checkpoint!r}; known: {sorted(self.predictors)}")
             try:
-                drop = drop_for(sensors, model.modalities)
-            except ValueError as e:
-                res["message"] = str(e)
-            else:
-                batch = frame_batch(frame, cfg)
-                try:
-                    out, dets = predict(model, cfg, batch, drop)
-                except ValueError as e:   # e.g. heatmap queries without a BEV sensor
-                    res["message"] = f"{checkpoint} cannot run on {sensors}: {e}"
-                    out = None
-        if out is not None:
-            d = dets[0]
+                pred = self.predictors[checkpoint](frame, sensors)
+            except ValueError as e:   # no shared sensor, heatmap queries without a BEV sensor
+                res["message"] = f"{checkpoint} cannot run on {sensors}: {e}"
+        if pred is not None:
+            out, d = pred["outputs"], pred["detections"]
             res["detections"] = {k: (v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v))
                                  for k, v in d.items()}
             g = out["extras"].get("gates")
             if g is not None:
-                res["gates"] = {m: float(g[0, j]) for j, m in enumerate(model.modalities)}
-            res["sampling"] = self._sampling(out, cfg)
+                res["gates"] = {m: float(g[0, j]) for j, m in enumerate(pred["modalities"])}
+            res["sampling"] = self._sampling(out, pred["point_range"])
+            drop = pred["dropped"]
             res["message"] = (f"{checkpoint}: {len(res['detections']['boxes'])} boxes kept"
                               + (f", dropped {'+'.join(drop)}" if drop else ""))
-        pred = res["detections"]["boxes"][: self.top_k] if res["detections"] is not None else None
-        res["figure"] = self._figure_2d(frame, mods, pred)
-        res["figure_3d"] = to_plotly(frame_geometries(frame, mods, pred),
+        boxes = res["detections"]["boxes"][: self.top_k] if pred is not None else None
+        res["figure"] = self._figure_2d(frame, mods, boxes)
+        res["figure_3d"] = to_plotly(frame_geometries(frame, mods, boxes),
                                      title=f"frame {frame.frame_id}")
-        if out is not None:
+        if pred is not None:
             res["figure_model"] = self._figure_model(res, frame)
         return res
 
-    def _sampling(self, out, cfg):
-        from .heatmaps import sampling_points, top_queries
+    @staticmethod
+    def _sampling(out, point_range):
         bev = [m for m in ("lidar", "radar") if m in out["extras"].get("sampling", {})]
         if not bev:
             return None
         q = top_queries(out, 0, 1)
         try:
-            return sampling_points(out, bev[0], q, cfg.model.point_range)
+            return sampling_points(out, bev[0], q, point_range)
         except ValueError:
             return None
 
     def _figure_2d(self, frame, mods, pred):
-        from matplotlib.patches import Polygon
-
-        from ..geometry import box_corners
-        from .frame import draw_frame
         fig = draw_frame(frame, mods, width_px=1100)
         if pred is not None and len(pred):
             ax_bev = fig.axes[1] if ("camera" in mods and frame.image_path is not None) \
@@ -121,8 +116,6 @@ class Explorer:
 
     @staticmethod
     def _draw_pred_camera(ax, frame, pred):
-        from ..geometry import box_corners, project_to_image, transform_points
-        from .frame import EDGES
         T, P2 = frame.calib_lidar.sensor_to_cam, frame.calib_lidar.P2
         for corners in box_corners(np.asarray(pred, float)):
             cam = transform_points(corners, T)
@@ -142,7 +135,6 @@ class Explorer:
             a.text(0.5, 0.5, "fusion without gates", ha="center", va="center")
             a.set_axis_off()
         if res["sampling"] is not None:
-            from .heatmaps import _bev_axes, _draw_boxes
             xy, w = res["sampling"]
             if len(frame.lidar):
                 b.scatter(frame.lidar[:, 1], frame.lidar[:, 0], s=0.1, c="0.75",
@@ -173,7 +165,7 @@ def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
     that never comes (seen with ipykernel 7, ipywidgets 8.1). Tick the box in JupyterLab,
     or show ``result["figure_3d"]`` in a cell of its own (notebooks/05_explorer does).
     """
-    import ipywidgets as w
+    import ipywidgets as w  # lazy: widgets only in a notebook kernel
 
     frame_ids = list(frame_ids or explorer.frame_ids)
     if not frame_ids:
@@ -182,9 +174,7 @@ def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
     def show(frame, prompt, checkpoint, sensors, view_3d):
         res = explorer.view(frame, prompt, checkpoint, sensors)
         if display_figures:
-            from IPython.display import display
-
-            from .scene3d import display_plotly
+            from IPython.display import display  # lazy: only inside a kernel
             print(f"frame {frame}: {res['prompt']!r}  {res['message']}")
             # PNG bytes rendered here, on the callback's thread, from Figures pyplot does
             # not know: nothing else in the kernel can redraw them half-way
