@@ -234,3 +234,32 @@ def test_lidar_and_radar_encoders_equal_old_code():
                                     list(twin.parameters()))
         for x, y in zip(g_new, g_ref):
             torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+
+
+# -- heatmap query init: resize, then the 1x1 projection ---------------------------------------
+def old_heatmap_logit(init, feats, text):
+    """HeatmapQueryInit's logit of 7de488b: resize(proj(x))."""
+    maps = [F.interpolate(init.proj[m](feats[m][0]), size=init.size, mode="bilinear",
+                          align_corners=False, antialias=True) for m in init.bev_modalities]
+    x = torch.stack(maps).mean(0)
+    gamma, beta = init.film(text).chunk(2, -1)
+    return init.head(x * (1 + gamma[..., None, None]) + beta[..., None, None])
+
+
+def test_heatmap_resize_then_project_equals_project_then_resize():
+    from t2s.models.tsformer import HeatmapQueryInit
+    torch.manual_seed(8)
+    pr = (0.0, -6.4, -3.0, 12.8, 6.4, 2.0)
+    for size, hw in [((4, 4), (13, 11)), ((8, 8), (5, 6))]:      # down- and upsampling
+        init = HeatmapQueryInit(8, ("lidar", "radar"), size, 5, pr)
+        with torch.no_grad():
+            for p in init.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+        feats = {m: [torch.randn(2, 8, *hw, requires_grad=True)] for m in ("lidar", "radar")}
+        text = torch.randn(2, 8)
+        logit, old = init(feats, text)[2], old_heatmap_logit(init, feats, text)
+        torch.testing.assert_close(logit, old, **F32)
+        wrt = [feats["lidar"][0], feats["radar"][0], init.proj["radar"].weight,
+               init.proj["radar"].bias]
+        for x, y in zip(torch.autograd.grad(logit.sum(), wrt), torch.autograd.grad(old.sum(), wrt)):
+            torch.testing.assert_close(x, y, **F32)

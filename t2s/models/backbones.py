@@ -300,14 +300,17 @@ class CameraEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"camera encoder expects images (B, 3, H, W), got {tuple(images.shape)}")
-        c = self.backbone(images)  # [C2, C3, C4, C5]
-        return self.neck([c[s - 2] for s in self.in_stages])
+        # channels-last memory through the CNN (faster convolutions on CPU, same values up to
+        # float rounding); the maps leave in the usual contiguous NCHW layout
+        c = self.backbone(images.contiguous(memory_format=torch.channels_last))  # [C2..C5]
+        return [o.contiguous() for o in self.neck([c[s - 2] for s in self.in_stages])]
 
 
 def build_camera_encoder(depth: int = 50, out_channels: int = 256, num_levels: int = 4,
                          in_stages: Sequence[int] | None = None, pretrained: str | Path | None = None,
                          base_channels: int = 64, frozen_bn: bool | None = None,
-                         norm_eval: bool = False, frozen_stages: int = -1) -> CameraEncoder:
+                         norm_eval: bool = False, frozen_stages: int = -1,
+                         backbone: str = "resnet") -> CameraEncoder:
     """Camera encoder from plain arguments.
 
     Args:

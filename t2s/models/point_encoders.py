@@ -387,8 +387,9 @@ class LidarEncoder(nn.Module):
         dev = self.pfn.linears[0].weight.device
         v = voxelize([p.to(dev, torch.float32) for p in points], self.point_range, self.voxel_size,
                      max_points=self.max_points)
-        return self.neck(self.bev.forward_pillars(self.pfn(v), v.coords, v.batch_size,
+        outs = self.neck(self.bev.forward_pillars(self.pfn(v), v.coords, v.batch_size,
                                                   self.ny, self.nx))
+        return [o.contiguous() for o in outs]  # the CNN runs channels-last; maps leave NCHW
 
 
 class RadarEncoder(nn.Module):
@@ -438,7 +439,7 @@ class RadarEncoder(nn.Module):
         outs = [x]
         for conv in self.extra:
             outs.append(conv(outs[-1]))
-        return outs
+        return [o.contiguous() for o in outs]  # channels-last inside; maps leave NCHW
 
 
 def build_lidar_encoder(**kw) -> LidarEncoder:

@@ -61,8 +61,10 @@ class HeatmapQueryInit(nn.Module):
                              persistent=False)
 
     def forward(self, feats: dict, text_global: torch.Tensor):
-        maps = [F.interpolate(self.proj[m](feats[m][0]), size=self.size, mode="bilinear",
-                              align_corners=False, antialias=True)
+        # proj (1x1 conv) and the resize are both linear and the resize weights of every cell
+        # sum to 1, so resizing first gives proj(resize(x)) = resize(proj(x)) on fewer cells
+        maps = [self.proj[m](F.interpolate(feats[m][0], size=self.size, mode="bilinear",
+                                           align_corners=False, antialias=True))
                 for m in self.bev_modalities if m in feats]
         if not maps:
             raise ValueError("heatmap query init needs a present BEV modality (lidar or radar)")
