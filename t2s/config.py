@@ -50,6 +50,10 @@ class DataConfig:
     #   every root and images are never enlarged
     range_filter: bool = True           # drop points / boxes outside point_range (paper: on)
     flip_prob: float = 0.5              # random mirror about the LiDAR x axis in training
+    flip_side_prompts: str = "rewrite"  # rewrite | skip: a flipped sample's side words
+    #   ("on the left") are swapped, and a prompt they cannot be swapped in safely is not
+    #   flipped (rewrite); or no sample whose prompt names a side is flipped (skip);
+    #   t2s.data.flip
     repeat: int = 2                     # RepeatDataset factor (paper: 2)
     max_lidar_points: int = 0           # 0 = keep all; else random subsample in training (CPU)
     num_workers: int = 0
@@ -150,6 +154,9 @@ class Config:
         if not 0.0 <= self.data.flip_prob <= 1.0:
             raise ConfigError(f"{source}: data.flip_prob must be in [0, 1], got "
                               f"{self.data.flip_prob}")
+        if self.data.flip_side_prompts not in ("rewrite", "skip"):
+            raise ConfigError(f"{source}: data.flip_side_prompts must be rewrite or skip, got "
+                              f"{self.data.flip_side_prompts!r}")
         if self.data.repeat < 1:
             raise ConfigError(f"{source}: data.repeat must be >= 1, got {self.data.repeat}")
         if self.train.scheduler not in ("cosine", "step", "constant"):

@@ -21,6 +21,11 @@ Conventions and choices
 * Augmentation randomness comes from ``numpy.random.default_rng([seed, epoch, index])``:
   the same (seed, epoch, index) always gives the same sample, so a resumed run sees exactly
   the data an uninterrupted one would, without saving worker RNG states.
+* The flip keeps the prompt true (:mod:`t2s.data.flip`): its side words are swapped
+  ("on the left" -> "on the right"); a prompt whose side words cannot be rewritten safely
+  ("the car that left"), or with ``side_prompts="skip"`` (``data.flip_side_prompts``) any
+  prompt naming a side, leaves its sample unflipped (``"flipped": False``); the random draw
+  is made all the same, so the other samples' augmentation does not change.
 """
 from __future__ import annotations
 
@@ -170,8 +175,15 @@ class GroundingDataset(Dataset):
     def __init__(self, root, split: str, sensors: str = "C+L+R5",
                  point_range=(0.0, -25.6, -3.0, 51.2, 25.6, 2.0), image_scale: float = 1.0,
                  train: bool = False, flip_prob: float = 0.5, range_filter: bool = True,
-                 max_lidar_points: int = 0, seed: int = 0, vod_root=None):
+                 max_lidar_points: int = 0, seed: int = 0, vod_root=None,
+                 side_prompts: str = "rewrite"):
+        from .flip import SIDE_PROMPT_MODES
         from .vod import VoDRoot
+
+        if side_prompts not in SIDE_PROMPT_MODES:
+            raise ValueError(f"data.flip_side_prompts must be one of "
+                             f"{', '.join(SIDE_PROMPT_MODES)}, got {side_prompts!r}")
+        self.side_prompts = side_prompts
 
         self.modalities, scans = parse_sensors(sensors)
         radar = f"R{scans}" if "radar" in self.modalities else None
@@ -209,12 +221,18 @@ class GroundingDataset(Dataset):
         rng = self.rng(index)
         flip = self.flip_prob > 0 and rng.random() < self.flip_prob
         return make_sample(frame, self.modalities, self.point_range, self.image_scale, flip,
-                           self.range_filter, self.max_lidar_points, rng)
+                           self.range_filter, self.max_lidar_points, rng,
+                           side_prompts=self.side_prompts)
 
 
 def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
-                range_filter=True, max_lidar_points=0, rng=None) -> dict:
-    """One Frame -> sample dict of tensors (LiDAR frame), optionally flipped and filtered."""
+                range_filter=True, max_lidar_points=0, rng=None, side_prompts="rewrite") -> dict:
+    """One Frame -> sample dict of tensors (LiDAR frame), optionally flipped and filtered.
+
+    A flip rewrites the prompt's side words; a prompt the flip cannot keep true (see
+    :func:`t2s.data.flip.flip_prompt`, ``side_prompts`` = ``rewrite`` | ``skip``) is not
+    flipped (``sample["flipped"]`` says what was done).
+    """
     boxes = np.asarray(frame.boxes, dtype=np.float32).reshape(-1, 7)
     try:
         labels = np.array([CLASS_INDEX[str(c)] for c in frame.classes], dtype=np.int64)
@@ -223,6 +241,11 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
                         f"({', '.join(VOD_CLASSES)})") from None
     lidar2img = np.asarray(frame.calib_lidar.sensor_to_img, dtype=np.float64)
     sample = {"frame_id": str(frame.frame_id), "prompt": frame.prompt or "", "flipped": flip}
+    if flip:
+        from .flip import flip_prompt
+        mirrored = flip_prompt(sample["prompt"], getattr(frame, "meaning", None), side_prompts)
+        flip = mirrored is not None
+        sample.update(prompt=mirrored if flip else sample["prompt"], flipped=flip)
 
     image = None
     # image_scale is the input size relative to VoD's full-resolution camera; a root written
@@ -347,7 +370,8 @@ def build_dataset(cfg, split: str, train: bool, seed: int = 0):
                           point_range=cfg.model.point_range, image_scale=data_cfg.image_scale,
                           train=train, flip_prob=data_cfg.flip_prob,
                           range_filter=data_cfg.range_filter,
-                          max_lidar_points=data_cfg.max_lidar_points, seed=seed)
+                          max_lidar_points=data_cfg.max_lidar_points, seed=seed,
+                          side_prompts=data_cfg.flip_side_prompts)
     if train and data_cfg.repeat > 1:
         return RepeatDataset(ds, data_cfg.repeat)
     return ds
