@@ -2,8 +2,14 @@
 
 Under ``torchrun --nproc_per_node N`` the same command trains with DDP (gloo on CPU, nccl on
 CUDA); ``train.batch_size`` is per process.
+
+Ctrl-C (SIGINT) or SIGTERM saves the last finished step and exits with one line naming the
+command that resumes the run (exit status 130 / 143).
 """
 from __future__ import annotations
+
+import os
+import shlex
 
 
 def add_arguments(p):
@@ -20,12 +26,33 @@ def add_arguments(p):
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
+def command_line(args, resume: bool) -> str:
+    """This command as a shell line (``--resume`` added or left out), under torchrun when it
+    runs under torchrun."""
+    words = ["--config", args.config, *args.overrides]
+    for item in args.more_overrides:
+        words += ["--set", item]
+    words += ["--out", args.out] + (["--resume"] if resume else [])
+    words += ["--no-progress"] if args.no_progress else []
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    launch = ["torchrun", "--nproc_per_node", str(world), "-m", "t2s"] if world > 1 else \
+        ["python", "-m", "t2s"]
+    return shlex.join(launch + ["train", *words])
+
+
+def interrupted_message(e, args) -> str:
+    """One line: what was saved and the command that continues the run."""
+    if e.saved_step is None:
+        return f"{e}; start again with: {command_line(args, resume=False)}"
+    return f"{e}; resume with: {command_line(args, resume=True)}"
+
+
 def run(args) -> int:
     import sys
 
     from ..config import ConfigError, load_config
     from ..engine.checkpoint import CheckpointError
-    from ..engine.train import train
+    from ..engine.train import TrainingInterrupted, train
     from ..errors import DataError
 
     try:
@@ -34,6 +61,10 @@ def run(args) -> int:
     except (ConfigError, CheckpointError, DataError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except TrainingInterrupted as e:
+        if e.rank == 0:
+            print(interrupted_message(e, args), file=sys.stderr)
+        return 128 + e.signum
     if summary.get("rank", 0) == 0:
         print(f"trained {summary['step']} steps ({summary['train_time_s']:.1f} s) -> {args.out}")
     return 0

@@ -17,16 +17,25 @@ Distributed
     gradients, rank 0 alone logs, evaluates and writes checkpoints (the others wait at a
     barrier). ``train.batch_size`` is per process, so the global batch is N times it.
 
+Ctrl-C and SIGTERM
+    stop the run cleanly (:class:`StopSignals`): the step in progress is finished, a checkpoint
+    of it is written (atomically, as always) and :class:`TrainingInterrupted` is raised; the
+    train command turns it into one line with the command that resumes the run. A second
+    Ctrl-C before the save stops at once without saving; during the save it is ignored.
+
 Log (``RUN_DIR/log.jsonl``), one JSON object a line, ``"event"`` one of ``start``,
 ``train`` (step, epoch, lr, losses, step/data seconds, train_time_s), ``eval`` (metrics),
 ``checkpoint``, ``resume``, ``end``.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import random
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,6 +78,14 @@ class Dist:
                          device=self.device if self.device.type == "cuda" else "cpu")
         torch.distributed.all_reduce(t)
         return float(t.item()) / self.world
+
+    def max(self, value: int) -> int:
+        if not self.enabled:
+            return int(value)
+        t = torch.tensor([int(value)], dtype=torch.int64,
+                         device=self.device if self.device.type == "cuda" else "cpu")
+        torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+        return int(t.item())
 
 
 def setup_distributed(device: str = "auto") -> Dist:
@@ -197,6 +214,114 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return out
 
 
+# -- Ctrl-C and SIGTERM ---------------------------------------------------------------------------
+class TrainingInterrupted(Exception):
+    """Training stopped by SIGINT or SIGTERM after ``step`` steps; ``saved_step`` is the step
+    the run's ``checkpoint`` holds (None: no checkpoint was written)."""
+
+    def __init__(self, signum: int, step: int, saved_step, checkpoint: Path, rank: int = 0):
+        self.signum, self.step, self.saved_step = int(signum), int(step), saved_step
+        self.checkpoint, self.rank = Path(checkpoint), rank
+        super().__init__(self.describe())
+
+    @property
+    def signame(self) -> str:
+        return signal.Signals(self.signum).name
+
+    def describe(self) -> str:
+        if self.saved_step is None:
+            return f"interrupted by {self.signame} at step {self.step}: no checkpoint written"
+        if self.saved_step == self.step:
+            return f"interrupted by {self.signame}: step {self.step} saved to {self.checkpoint}"
+        return (f"interrupted by {self.signame} at step {self.step} before it was saved: "
+                f"{self.checkpoint} holds step {self.saved_step}")
+
+
+class _StopNow(KeyboardInterrupt):
+    """Raised by :class:`StopSignals`' handler where a signal stops the run at once."""
+
+
+class StopSignals:
+    """SIGINT / SIGTERM during :func:`train` (a context manager; inert outside the main thread).
+
+    Modes: ``"now"`` (set-up, and evaluations under :meth:`immediate`): a signal stops at once.
+    ``"step"`` (the training loop): the first signal is only recorded; the loop asks
+    :meth:`requested` after each step, then saves that step and raises. A second SIGINT stops
+    at once without saving (the previous checkpoint stays as it was); a further SIGTERM (which
+    torchrun sends after forwarding a Ctrl-C) is only recorded. :meth:`protected` (checkpoint
+    writes): signals are recorded, never raised, so that a checkpoint is always written whole.
+    Leaving the context by a stop-at-once raises :class:`TrainingInterrupted` instead.
+    """
+
+    def __init__(self, checkpoint: Path):
+        self.checkpoint, self.signum, self.mode = Path(checkpoint), None, "now"
+        self.step, self.saved_step, self.rank = 0, None, 0
+        self._previous, self._on_exit = {}, []
+
+    def __enter__(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, typ, exc, tb):
+        self.mode = "protected"
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        for fn in self._on_exit:
+            fn()
+        if isinstance(exc, _StopNow):
+            raise self.interrupted() from None
+        return False
+
+    def _handle(self, signum, frame):
+        first = self.signum is None
+        if first:
+            self.signum = signum
+        if self.mode == "now" or (self.mode == "step" and not first and signum == signal.SIGINT):
+            raise _StopNow()
+
+    def on_exit(self, fn) -> None:
+        """Call ``fn()`` when the context ends (closing a progress bar before the message)."""
+        self._on_exit.append(fn)
+
+    def requested(self, dist: Dist) -> bool:
+        """Was a stop asked for (on any rank: every rank calls this at the same step)?"""
+        signum = dist.max(self.signum or 0)
+        if signum and self.signum is None:
+            self.signum = signum
+        return bool(signum)
+
+    @contextlib.contextmanager
+    def protected(self):
+        previous, self.mode = self.mode, "protected"
+        try:
+            yield
+        finally:
+            self.mode = previous
+
+    @contextlib.contextmanager
+    def immediate(self):
+        """A signal (or one already recorded) raises at once inside (an evaluation)."""
+        if self.signum is not None:
+            raise _StopNow()
+        previous, self.mode = self.mode, "now"
+        try:
+            yield
+        finally:
+            self.mode = previous
+
+    def interrupted(self) -> TrainingInterrupted:
+        return TrainingInterrupted(self.signum or signal.SIGINT, self.step, self.saved_step,
+                                   self.checkpoint, self.rank)
+
+
+def _ignore_stop_signals(worker_id: int) -> None:
+    """DataLoader workers leave SIGINT / SIGTERM to the training process, which stops them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 # -- the loop -------------------------------------------------------------------------------------
 class JsonlLog:
     def __init__(self, path: Path, enabled: bool):
@@ -214,8 +339,16 @@ class JsonlLog:
         if not (self.enabled and self.path.exists()):
             return
         keep = [ln for ln in self.path.read_text().splitlines()
-                if ln.strip() and json.loads(ln).get("step", 0) <= step]
+                if ln.strip() and _record_step(ln) <= step]
         atomic_write_text(self.path, "".join(ln + "\n" for ln in keep))
+
+
+def _record_step(line: str) -> float:
+    """A log line's step (a torn last line, from a killed process, counts as past every step)."""
+    try:
+        return json.loads(line).get("step", 0)
+    except json.JSONDecodeError:
+        return math.inf
 
 
 def _loss_items(losses: dict) -> dict:
@@ -230,12 +363,22 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
 
     ``evaluate_fn(model, cfg, max_frames) -> dict`` runs the periodic evaluations (default:
     :func:`t2s.engine.infer.evaluate_model` on ``data.val_split``).
+
+    SIGINT / SIGTERM raise :class:`TrainingInterrupted` after saving the last finished step
+    (see :class:`StopSignals`).
     """
+    with StopSignals(Path(out_dir) / "checkpoint") as signals:
+        return _train(cfg, out_dir, resume, progress, evaluate_fn, keep_model, signals)
+
+
+def _train(cfg: Config, out_dir, resume, progress, evaluate_fn, keep_model,
+           signals: StopSignals) -> dict:
     out_dir = Path(out_dir)
     tcfg = cfg.train
     dist = setup_distributed(tcfg.device)
     set_determinism(tcfg.deterministic, tcfg.num_threads)
     seed_everything(tcfg.seed + dist.rank)
+    signals.rank = dist.rank
     ckpt_path = out_dir / "checkpoint"
     if dist.main:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -271,6 +414,7 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
         scheduler.load_state_dict(state["scheduler"])
         step, epoch = int(state["step"]), int(state["epoch"])
         skip, train_time = int(state["batch_in_epoch"]), float(state["train_time_s"])
+        signals.step = signals.saved_step = step
         ranks = state["rng"].get("ranks") if isinstance(state["rng"], dict) else None
         if ranks is not None and len(ranks) == dist.world:
             set_rng_state(ranks[dist.rank])
@@ -295,6 +439,7 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
     if evaluate_fn is None:
         from .infer import evaluate_model as evaluate_fn  # noqa: N813
 
+    @signals.protected()  # a Ctrl-C waits until the checkpoint is written
     def checkpoint(step, epoch, batch_in_epoch):
         sync_buffers(model, dist)
         rngs = rng_state()
@@ -311,15 +456,21 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
                             config=cfg.to_dict(), rng=rngs)
             log.write(event="checkpoint", step=step, epoch=epoch, path=ckpt_path.name)
         dist.barrier()
+        signals.saved_step = step
 
     def periodic_eval(step):
         if dist.main:
             saved = torch.get_rng_state()
             t0 = time.perf_counter()
-            metrics = evaluate_fn(model, cfg, tcfg.eval_max_frames)
+            try:
+                with signals.immediate():
+                    metrics = evaluate_fn(model, cfg, tcfg.eval_max_frames)
+            except _StopNow:  # Ctrl-C / SIGTERM: this evaluation is dropped, the run stops
+                metrics = None
             torch.set_rng_state(saved)
-            log.write(event="eval", step=step, train_time_s=round(train_time, 3),
-                      eval_s=round(time.perf_counter() - t0, 3), **metrics)
+            if metrics is not None:
+                log.write(event="eval", step=step, train_time_s=round(train_time, 3),
+                          eval_s=round(time.perf_counter() - t0, 3), **metrics)
             set_train_mode(model, tcfg.norm_eval)
         dist.barrier()
 
@@ -327,6 +478,7 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
     if progress and dist.main:
         from tqdm.auto import tqdm
         bar = tqdm(total=total, initial=step, desc="train", dynamic_ncols=True)
+        signals.on_exit(bar.close)
 
     loader_gen = torch.Generator()
     loader_gen.manual_seed(tcfg.seed)
@@ -336,13 +488,15 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
     last = {}
     next_eval_s = (math.floor(train_time / tcfg.eval_every_s) + 1) * tcfg.eval_every_s \
         if tcfg.eval_every_s else math.inf
+    signals.mode = "step"  # from here a signal stops after the step in progress
     while not stop:
         sampler.set_epoch(epoch)
         dataset.set_epoch(epoch)
         order = list(sampler)[skip * tcfg.batch_size:]
         loader = DataLoader(dataset, batch_size=tcfg.batch_size, sampler=order,
                             collate_fn=collate, drop_last=drop_last,
-                            num_workers=cfg.data.num_workers, generator=loader_gen)
+                            num_workers=cfg.data.num_workers, generator=loader_gen,
+                            worker_init_fn=_ignore_stop_signals)
         batch_in_epoch = skip
         t_data = time.perf_counter()
         for batch in loader:
@@ -361,6 +515,7 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
             lr = optimizer.param_groups[0]["lr"]
             scheduler.step()
             step += 1
+            signals.step = step
             batch_in_epoch += 1
             step_s = time.perf_counter() - t0
             train_time += step_s + data_s
@@ -386,6 +541,9 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
                 periodic_eval(step)
                 while tcfg.eval_every_s and next_eval_s <= train_time:
                     next_eval_s += tcfg.eval_every_s
+            if signals.requested(dist):  # Ctrl-C / SIGTERM: save this step below, then raise
+                stop = True
+                break
             if done_epoch:
                 break
             t_data = time.perf_counter()
@@ -400,8 +558,10 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
         bar.close()
 
     checkpoint(step, epoch, skip)
-    if tcfg.eval_at_end:
+    if tcfg.eval_at_end and not signals.requested(dist):
         periodic_eval(step)
+    if signals.requested(dist):
+        raise signals.interrupted()
     summary = {"step": step, "epoch": epoch, "train_time_s": round(train_time, 3),
                "losses": last, "world": dist.world, "rank": dist.rank}
     log.write(event="end", **summary)
