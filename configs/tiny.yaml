@@ -16,7 +16,7 @@ model:
   lidar_levels: 2
   radar_pillar: [1.6, 1.6]
   heatmap_size: [8, 8]
-  text_options: {dropout: 0.0}   # no dropout anywhere: batched == per-sample (DDP test)
+  text_options: {small: {dropout: 0.0}}   # no dropout anywhere: batched == per-sample (DDP test)
 train:
   epochs: 1
   batch_size: 2

@@ -1,11 +1,15 @@
 """t2s: multi-sensor 3D visual grounding workbench (one subcommand per module, imported when used).
 
-Each command module defines ``add_arguments(parser)`` and ``run(args) -> int``.
+Each command module defines ``add_arguments(parser)`` and ``run(args) -> int``. A command's
+own errors are printed by :func:`main` as one ``error: ...`` line on stderr (exit 2): the
+project's error types (:data:`USER_ERRORS`) and Ctrl-C (``interrupted``, exit 130); any other
+exception is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 # name -> (module, one-line help). Modules are imported lazily so `--help` is instant.
@@ -30,7 +34,44 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+#: "module:class" of the exceptions that report bad input (a file, an option, an argument):
+#: printed as one line. Looked up only in modules already imported (a command that never
+#: imported a module cannot have raised its error), so the CLI stays quick to start.
+USER_ERRORS = ("t2s.errors:DataError", "t2s.config:ConfigError",
+               "t2s.engine.checkpoint:CheckpointError", "t2s.models.text:TextEncoderError",
+               "t2s.sweep:SweepError")
+
+
+def user_error_types() -> tuple:
+    types = []
+    for spec in USER_ERRORS:
+        module, name = spec.split(":")
+        typ = getattr(sys.modules.get(module), name, None)
+        if isinstance(typ, type):
+            types.append(typ)
+    return tuple(types)
+
+
+def one_line(exc: BaseException) -> str:
+    """An error message on one line (the lines of a multi-line message joined by "; ")."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return "; ".join(lines) or type(exc).__name__
+
+
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted (Ctrl-C)", file=sys.stderr)
+        return 128 + signal.SIGINT
+    except Exception as e:
+        if isinstance(e, user_error_types()):
+            print(f"error: {one_line(e)}", file=sys.stderr)
+            return 2
+        raise
+
+
+def _main(argv) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and argv[0] in COMMANDS else None
     parser = build_parser(command)

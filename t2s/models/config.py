@@ -57,7 +57,8 @@ class ModelConfig:
     text_hidden: int = 128              # hidden width of LRPS's phi_m
     layout: str = "per_layer"           # per_layer | once
     text_encoder: str = "clip"          # minilm | clip | small | none
-    text_options: dict = field(default_factory=dict)   # keyword options of build_text_encoder
+    text_options: dict = field(default_factory=dict)   # options of the text encoder; per-encoder
+    #   sections ({small: {dropout: 0.0}, clip: {clip_checkpoint: PATH}}) apply to that one only
     camera_depth: int = 101             # ResNet depth (18/34/50/101)
     camera_levels: int = 4              # FPN levels sampled by the camera branch
     camera_base_channels: int = 64      # ResNet width (64 = standard, torchvision-compatible)
@@ -154,6 +155,8 @@ class ModelConfig:
             raise ValueError(f"model.fusion: {e}") from None
         choice("layout", LAYOUTS)
         choice("text_encoder", TEXT_ENCODERS)
+        from .text import check_text_options
+        check_text_options(self.text_encoder, self.text_options)  # names model.text_options
         choice("query_init", QUERY_INITS)
         choice("class_rule", CLASS_RULES)
         if self.camera_depth not in (18, 34, 50, 101, 152):
