@@ -27,9 +27,3 @@ def parse_sensors(spec: str) -> tuple[tuple[str, ...], int]:
     if not found:
         raise ValueError(f"empty sensor set {spec!r}")
     return tuple(m for m in MODALITIES if m in found), radar_scans
-
-
-def format_sensors(modalities, radar_scans: int = 5) -> str:
-    """Inverse of :func:`parse_sensors`."""
-    tokens = {"camera": "C", "lidar": "L", "radar": f"R{radar_scans}"}
-    return "+".join(tokens[m] for m in MODALITIES if m in modalities)

@@ -196,17 +196,6 @@ def gates_over_frames(model, cfg, frames, drop=()) -> tuple[np.ndarray, list]:
     return np.stack(gates) if gates else np.zeros((0, len(model.modalities))), cues
 
 
-def seconds_per_frame(model, cfg, frames, drop=(), warmup: int = 1) -> float:
-    """Mean wall time (s) of one forward + post-processing per frame (batch 1)."""
-    batches = [frame_batch(f, cfg) for f in frames]
-    for b in batches[:warmup]:
-        predict(model, cfg, b, drop)
-    t0 = time.perf_counter()
-    for b in batches:
-        predict(model, cfg, b, drop)
-    return (time.perf_counter() - t0) / max(1, len(batches))
-
-
 # --------------------------------------------------------------------------------------
 # One training run from notebook parameters (notebooks/02_train, the sweeps, the demo)
 # --------------------------------------------------------------------------------------

@@ -103,10 +103,6 @@ class Frame:
                 raise DataError(f"{self.image_path}: cannot read the image ({e})") from None
         return self._image
 
-    @property
-    def num_referred(self) -> int:
-        return len(self.boxes)
-
     def __repr__(self) -> str:
         return (f"Frame({self.frame_id!r}, split={self.split!r}, lidar={len(self.lidar)} pts, "
                 f"radar {self.radar_choice}={len(self.radar)} pts, image_size={self.image_size}, "
