@@ -12,7 +12,8 @@ import copy
 import torch
 import torch.nn.functional as F
 
-from t2s.models.point_encoders import (LidarEncoder, RadarEncoder, sparse_conv2d, voxelize)
+from t2s.models.point_encoders import (LidarEncoder, RadarEncoder, scatter_max, sparse_conv2d,
+                                      voxelize)
 from t2s.models.deform_attn import flatten_maps, ms_deform_attn, ms_deform_attn_maps
 from t2s.models.samplers import DeformBranch, SamplerContext, anchor_2d, build_sampler
 
@@ -52,14 +53,33 @@ def old_pillar_scatter(feats, coords, batch_size, ny, nx):
     return canvas.view(-1, batch_size, ny, nx).transpose(0, 1)
 
 
+def old_scatter_max(values, index, num):
+    """scatter_max of 7de488b."""
+    out = values.new_zeros(num, values.shape[1])
+    return out.scatter_reduce(0, index.unsqueeze(1).expand_as(values), values, reduce="amax",
+                              include_self=False)
+
+
+def old_pfn(pfn, v):
+    """PillarFeatureNet.forward of 7de488b."""
+    x = pfn.point_inputs(v)
+    for i, (lin, norm) in enumerate(zip(pfn.linears, pfn.norms)):
+        x = F.relu(norm(lin(x)))
+        m = old_scatter_max(x, v.point_voxel, v.num_voxels)
+        if i < len(pfn.linears) - 1:
+            x = torch.cat([x, m[v.point_voxel]], 1)
+    return m
+
+
 def old_lidar_forward(enc: LidarEncoder, points):
     v = voxelize(points, enc.point_range, enc.voxel_size, max_points=enc.max_points)
-    return enc.neck(enc.bev(old_pillar_scatter(enc.pfn(v), v.coords, v.batch_size, enc.ny, enc.nx)))
+    return enc.neck(enc.bev(old_pillar_scatter(old_pfn(enc.pfn, v), v.coords, v.batch_size,
+                                               enc.ny, enc.nx)))
 
 
 def old_radar_forward(enc: RadarEncoder, points):
     v = voxelize(points, enc.point_range, enc.voxel_size, max_points=enc.max_points)
-    x = old_pillar_scatter(enc.pfn(v), v.coords, v.batch_size, enc.ny, enc.nx)
+    x = old_pillar_scatter(old_pfn(enc.pfn, v), v.coords, v.batch_size, enc.ny, enc.nx)
     if enc.proj is not None:
         x = enc.proj(x)
     outs = [x]
@@ -201,6 +221,31 @@ def test_sparse_conv_equals_dense_conv_of_the_canvas():
         gs = torch.autograd.grad((sparse * probe).sum(), (feats, w, bias))
         for x, y in zip(gs, gd):
             torch.testing.assert_close(x, y, **F64)
+
+
+def test_segment_max_equals_scatter_reduce_max():
+    g = torch.Generator().manual_seed(9)
+    counts = torch.tensor([3, 1, 4, 2, 5])
+    index = torch.repeat_interleave(torch.arange(5), counts)
+    x = torch.randn(int(counts.sum()), 6, generator=g, dtype=torch.float64)
+    x[1, 2] = x[0, 2] = x[:3, 2].max() + 1.0         # a tie at a positive maximum
+    x[3, :] = -0.5                                    # a one-point group
+    x.requires_grad_(True)
+    new = scatter_max(x, index, 5, counts)
+    old = old_scatter_max(x, index, 5)
+    assert torch.equal(new, old)
+    probe = torch.randn(new.shape, generator=g, dtype=torch.float64)
+    g_new, = torch.autograd.grad((new * probe).sum(), x)
+    g_old, = torch.autograd.grad((old * probe).sum(), x)
+    torch.testing.assert_close(g_new, g_old, **F64)
+    assert g_new[0, 2] == g_new[1, 2] == probe[0, 2] / 2   # shared by the tie
+    # scatter_reduce also counts its zero-initialised output as a tie where a group's maximum
+    # is exactly 0; the pillar net's inputs there are ReLU zeros, which pass no gradient
+    # either way (the encoder test below compares the whole encoders)
+    z = torch.zeros(4, 2, dtype=torch.float64, requires_grad=True)
+    g_new, = torch.autograd.grad(scatter_max(z, torch.tensor([0, 0, 1, 1]), 2,
+                                             torch.tensor([2, 2])).sum(), z)
+    assert torch.equal(g_new, torch.full((4, 2), 0.5, dtype=torch.float64))
 
 
 def _cloud(n, f, seed):

@@ -160,10 +160,37 @@ def scatter_mean(values: torch.Tensor, index: torch.Tensor, num: int) -> torch.T
     return s / n.clamp(min=1).unsqueeze(1)
 
 
-def scatter_max(values: torch.Tensor, index: torch.Tensor, num: int) -> torch.Tensor:
-    """Maximum of ``values (N, C)`` per group -> ``(num, C)`` (0 for empty groups)."""
+def scatter_max(values: torch.Tensor, index: torch.Tensor, num: int,
+                counts: torch.Tensor | None = None) -> torch.Tensor:
+    """Maximum of ``values (N, C)`` per group -> ``(num, C)`` (0 for empty groups).
+
+    The gradient of a group's maximum is shared equally by the values equal to it (as
+    ``scatter_reduce(..., "amax")`` does). With ``counts`` (``(num,)`` group sizes, every one
+    >= 1, and ``index`` sorted, i.e. groups stored one after the other, as :func:`voxelize`
+    leaves them) the maxima are segment reductions over contiguous rows: the same numbers and
+    gradients, several times faster on CPU.
+    """
+    if counts is not None and len(counts) == num and num and bool((counts > 0).all()):
+        return _SegmentMax.apply(values, index, counts)
     out = values.new_zeros(num, values.shape[1])
     return out.scatter_reduce(0, index.unsqueeze(1).expand_as(values), values, reduce="amax", include_self=False)
+
+
+class _SegmentMax(torch.autograd.Function):
+    """Maxima of consecutive row segments; backward shares each gradient among the ties."""
+
+    @staticmethod
+    def forward(ctx, values, index, counts):
+        out = torch.segment_reduce(values, "max", lengths=counts, axis=0, unsafe=True)
+        ctx.save_for_backward(values, index, counts, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        values, index, counts, out = ctx.saved_tensors
+        hit = values == out.index_select(0, index)                       # (N, C) ties
+        ties = torch.segment_reduce(hit.to(grad.dtype), "sum", lengths=counts, axis=0, unsafe=True)
+        return (grad / ties).index_select(0, index) * hit, None, None
 
 
 class _PointBatchNorm(nn.BatchNorm1d):
@@ -230,7 +257,7 @@ class PillarFeatureNet(nn.Module):
         x = self.point_inputs(v)  # (N', Cin)
         for i, (lin, norm) in enumerate(zip(self.linears, self.norms)):
             x = F.relu(norm(lin(x)))  # (N', c or c/2)
-            m = scatter_max(x, v.point_voxel, v.num_voxels)  # (P, .)
+            m = scatter_max(x, v.point_voxel, v.num_voxels, v.counts)  # (P, .)
             if i < len(self.linears) - 1:
                 x = torch.cat([x, m[v.point_voxel]], 1)
         return m  # (P, channels[-1])
