@@ -137,13 +137,14 @@ def test_evaluate_kitti_command_prints_table_and_writes_json(tmp_path, capsys):
     for word in ("EAA R11", "DCA R11", "Car 3D", "Pedestrian 3D", "Cyclist 3D", "mAP", "mAOS", "Car BEV"):
         assert word in text
     res = json.loads(out.read_text())
-    assert list(res) == ["EAA", "DCA", "height_rule"]
+    assert list(res) == ["EAA", "DCA", "height_rule", "warnings"]
     for region in (res["EAA"], res["DCA"]):
         assert list(region) == ["Car", "Pedestrian", "Cyclist", "mAP_3d_R11", "mAP_3d_R40",
-                                "mAOS_R11", "mAOS_R40"]
+                                "mAOS_R11", "mAOS_R40", "max_mAP_3d_R11", "max_mAP_3d_R40"]
         for c in ("Car", "Pedestrian", "Cyclist"):
             assert list(region[c]) == ["3d_R11", "3d_R40", "bev_R11", "bev_R40", "2d_R11",
-                                       "aos_R11", "aos_R40"]
+                                       "aos_R11", "aos_R40", "num_gt", "max_3d_R11", "max_3d_R40"]
+            assert isinstance(region[c].pop("num_gt"), int)
             assert all(isinstance(v, float) and 0 <= v <= 100 for v in region[c].values())
     assert res["EAA"]["Car"]["3d_R40"] == pytest.approx(100 / 40)
     assert res["EAA"]["mAP_3d_R40"] == pytest.approx(100 / 40 / 3)

@@ -45,7 +45,7 @@ def test_perfect_predictions_give_100_everywhere():
     for region in ("EAA", "DCA"):
         for c in ("Car", "Pedestrian", "Cyclist"):
             for k, v in res[region][c].items():
-                assert v == pytest.approx(100.0), (region, c, k)
+                assert v == (42 if k == "num_gt" else pytest.approx(100.0)), (region, c, k)
         assert res[region]["mAP_3d_R11"] == pytest.approx(100.0)
         assert res[region]["mAOS_R40"] == pytest.approx(100.0)
 

@@ -1,7 +1,9 @@
 """``python -m t2s evaluate RUN_DIR/checkpoint --split val [--drop camera|lidar|radar] [--drop-each]``.
 
 Writes KITTI predictions (with projected 2D boxes) and ``report.json`` / ``report.md`` under
-``RUN_DIR/eval/<split>[_drop-<m>]/`` (or ``--out``) and prints the Markdown report.
+``RUN_DIR/eval/<split>[_drop-<m>]/`` (or ``--out``) and prints the Markdown report, its
+notes and its warnings (``warning: ... capped ...`` for each class whose AP a small split
+caps, see :func:`t2s.eval.notes.capped_notes`).
 """
 from __future__ import annotations
 
@@ -56,5 +58,7 @@ def run(args) -> int:
     print((out / "report.md").read_text())
     for note in report.get("notes") or ():
         print(f"note: {note}")
+    for warning in report.get("warnings") or ():
+        print(f"warning: {warning}")
     print(f"wrote {out}/report.json, report.md and pred/")
     return 0

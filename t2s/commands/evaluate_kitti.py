@@ -3,9 +3,13 @@
 The VoD protocol (:mod:`t2s.eval.vod_protocol`) on two KITTI-format folders; prints the table
 (EAA and DCA rows: Car, Pedestrian, Cyclist 3D AP, mAP, mAOS, BEV AP) and optionally writes
 the JSON ``{"EAA": {"Car": {"3d_R11", "3d_R40", "bev_R11", "bev_R40", "2d_R11", "aos_R11",
-"aos_R40"}, "Pedestrian": {..}, "Cyclist": {..}, "mAP_3d_R11", "mAP_3d_R40", "mAOS_R11",
-"mAOS_R40"}, "DCA": {..}, "height_rule": {"min_height", "pixel_scale", "source"}}``
-(percentages).  The 40 px height rule is applied in the label images' pixels: ``40 * S`` for
+"aos_R40", "num_gt", "max_3d_R11", "max_3d_R40"}, "Pedestrian": {..}, "Cyclist": {..},
+"mAP_3d_R11", "mAP_3d_R40", "mAOS_R11", "mAOS_R40", "max_mAP_3d_R11", "max_mAP_3d_R40"},
+"DCA": {..}, "height_rule": {"min_height", "pixel_scale", "source"}, "warnings": [...]}``
+(percentages).  ``num_gt`` is a class's valid ground truth after the protocol's filters and
+``max_*`` what a perfect detector scores: a class with fewer than 41 valid boxes is capped
+below 100 (:func:`t2s.eval.vod_protocol.perfect_ap`), and a ``warning:`` line containing
+"capped" is printed (and kept in ``warnings``) for each.  The 40 px height rule is applied in the label images' pixels: ``40 * S`` for
 a root whose ``synth.json`` records ``image_scale`` S (found above GT_DIR), or as set by
 ``--pixel-scale`` / ``--min-height``; the output says which rule was applied.
 """
@@ -127,7 +131,12 @@ def run(args) -> int:
           f"predicted boxes" + (f" ({len(missing)} frames without predictions)" if missing else ""))
     print(describe_height_rule(rule))
     print(format_table(res))
+    from ..eval.notes import capped_notes
+    capped = capped_notes(res)
+    for line in capped:
+        print(f"warning: {line}")
     res["height_rule"] = rule
+    res["warnings"] = capped
     if args.json:
         atomic_write_json(args.json, res)
         print(f"wrote {args.json}")

@@ -9,7 +9,10 @@ Scored against the frame's referred labels as released (``label_2``, not range-f
 referred object outside the model's range counts as missed, as in the official evaluation):
 
 * the VoD protocol (:func:`t2s.eval.vod_protocol.evaluate_vod`): EAA and DCA, per-class 3D /
-  BEV / 2D AP with R11 and R40, AOS, mAP and mAOS;
+  BEV / 2D AP with R11 and R40, AOS, mAP and mAOS, and per class the valid ground truth
+  (``num_gt``) and what a perfect detector reaches (``max_3d_R11`` / ``max_3d_R40``); a
+  class with fewer than 41 valid boxes is capped below 100, said in ``warnings``
+  (:func:`t2s.eval.notes.capped_notes`) and at the top of ``report.md``;
 * grounding accuracy (:mod:`t2s.eval.grounding`): Acc@0.25 / Acc@0.5 / mean IoU of the
   top-1 box per prompt. The top-1 box is the highest-scoring query of the last decoder layer,
   taken *before* the score threshold, so every prompt has exactly one answer;
@@ -35,7 +38,8 @@ from ..io import atomic_write_json, atomic_write_text
 from .checkpoint import load_checkpoint, load_model_state
 
 REPORT_KEYS = ("checkpoint", "step", "split", "frames", "sensors", "drop", "EAA", "DCA",
-               "grounding", "breakdown", "dropout", "dropout_by_sensor", "notes", "timing")
+               "grounding", "breakdown", "dropout", "dropout_by_sensor", "notes", "warnings",
+               "timing")
 
 
 def _eval_dataset(cfg: Config, split: str):
@@ -222,7 +226,7 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
     seconds = time.perf_counter() - t0
     write_kitti(recs, out_dir / "pred")
     main = score_records(recs)
-    from ..eval.notes import prediction_notes
+    from ..eval.notes import capped_notes, prediction_notes
     notes = prediction_notes(recs, cfg.eval.score_threshold)
     dropout = {_drop_name(drop): summary_metrics(main)}
     # per dropped sensor, the breakdown pooled by needed sensor: does dropping the camera
@@ -248,6 +252,7 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
         "EAA": main["EAA"], "DCA": main["DCA"], "grounding": main["grounding"],
         "breakdown": main["breakdown"], "dropout": dropout,
         "dropout_by_sensor": dropout_by_sensor, "notes": notes,
+        "warnings": capped_notes(main),
         "timing": {"seconds": round(seconds, 3),
                    "frames_per_s": round(len(recs) / max(seconds, 1e-9), 3)},
     }
@@ -286,6 +291,7 @@ def report_markdown(r: dict) -> str:
              f"Split `{r['split']}`, {r['frames']} frames, sensors {r['sensors']}"
              + (f", dropped: {', '.join(r['drop'])}" if r["drop"] else "") + ".", "",
              *[f"**Note:** {n}.\n" for n in r.get("notes") or ()],
+             *[f"**Warning:** {w}.\n" for w in r.get("warnings") or ()],
              "## VoD protocol (3D AP, %, R11 / R40)", "",
              "| region | Car | Pedestrian | Cyclist | mAP R11 | mAP R40 | mAOS R11 | mAOS R40 |",
              "|---|---|---|---|---|---|---|---|"]

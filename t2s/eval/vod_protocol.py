@@ -25,6 +25,14 @@ object evaluation in python):
   AOS adds (1 + cos(alpha_gt - alpha_dt)) / 2 per true positive of the 2D matching.
 * mAP = mean over the classes of the 3D AP; mAOS = mean of the AOS.
 
+What caps the numbers on small splits (:func:`perfect_ap`): the thresholds are taken from
+the true-positive scores, at most one per valid ground-truth box, so a class with ``n < 41``
+valid boxes (after the filters above) has ``n`` thresholds, and precision is 0 beyond them:
+even a perfect detector scores ``ceil(n / 4) / 11`` (R11) and ``(n - 1) / 40`` (R40)
+(13 boxes: 36.4 / 30.0).  Every class dict carries ``num_gt`` (its valid boxes) and
+``max_3d_R11`` / ``max_3d_R40`` (the perfect detector's 3D AP), every region dict
+``max_mAP_3d_R11`` / ``max_mAP_3d_R40``.
+
 Where we differ from the released code, on purpose:
 
 * our rotated IoU is exact float64 (:mod:`t2s.eval.iou`); the official float32 one returns
@@ -52,6 +60,7 @@ from .iou import iou_2d_pairs, rect_intersection_pairs
 __all__ = [
     "CLASSES", "MIN_OVERLAPS", "MIN_HEIGHT", "N_SAMPLE_PTS", "REGIONS", "in_corridor",
     "kitti_thresholds", "ap_r11", "ap_r40", "FrameSet", "evaluate_vod", "class_curves",
+    "perfect_ap", "UNCAPPED_GT",
 ]
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -65,6 +74,7 @@ NEIGHBOURS = {"car": "van", "pedestrian": "person_sitting"}  # KITTI's "neighbou
 MIN_HEIGHT = 40.0
 MAX_OCCLUSION = 4  # the devkit's single difficulty level: no occlusion limit in practice
 N_SAMPLE_PTS = 41
+UNCAPPED_GT = N_SAMPLE_PTS  # fewer valid ground-truth boxes cap AP below 100 (perfect_ap)
 CORRIDOR = (-4.0, 4.0, 25.0)  # camera x in [-4, 4], z <= 25 (m)
 
 
@@ -121,6 +131,22 @@ def ap_r11(prec) -> float:
 def ap_r40(prec) -> float:
     """40-point AP (%) (samples 1..40) of a 41-point precision curve."""
     return _seq_sum(np.asarray(prec)[1:]) / 40 * 100
+
+
+def perfect_ap(num_gt: int) -> tuple[float, float]:
+    """(R11, R40) AP (%) of a perfect detector on a class with ``num_gt`` valid boxes.
+
+    Computed by this module's own rules: the thresholds :func:`kitti_thresholds` takes
+    from ``num_gt`` true positives, precision 1 at each and 0 beyond.  Equals
+    ``ceil(n / 4) / 11`` and ``(n - 1) / 40`` for ``0 < n < 41``, 100 for ``n >= 41``, 0
+    for ``n = 0``.
+    """
+    n = int(num_gt)
+    if n <= 0:
+        return 0.0, 0.0
+    prec = np.zeros(N_SAMPLE_PTS)
+    prec[:len(kitti_thresholds(np.ones(n), n))] = 1.0
+    return ap_r11(prec), ap_r40(prec)
 
 
 # ------------------------------------------------------------------ data
@@ -439,7 +465,10 @@ def evaluate_vod(gt: Sequence[Labels] | FrameSet, dt: Sequence[Labels] | None = 
     ``regions`` names entries of :data:`REGIONS` or maps names to ``inside(loc_cam) -> bool``
     functions (ground truth and detections outside are ignored, like DCA).  Returns
     ``{region: {cls: {"3d_R11", "3d_R40", "bev_R11", "bev_R40", "2d_R11", "aos_R11",
-    "aos_R40"}, "mAP_3d_R11", "mAP_3d_R40", "mAOS_R11", "mAOS_R40"}}``; with
+    "aos_R40", "num_gt", "max_3d_R11", "max_3d_R40"}, "mAP_3d_R11", "mAP_3d_R40",
+    "mAOS_R11", "mAOS_R40", "max_mAP_3d_R11", "max_mAP_3d_R40"}}``: ``num_gt`` is the
+    class's valid ground truth in the region (after the height, class and region filters),
+    ``max_*`` what a perfect detector scores there (:func:`perfect_ap`); with
     ``return_curves`` each class also gets ``"curves"`` (the 41-point precision curves).
     ``min_height`` is the 2D-height rule in pixels of the label files' images (40 for VoD's
     full-resolution 1936 x 1216 images); a root whose images and calibration were shrunk by a
@@ -479,6 +508,8 @@ def evaluate_vod(gt: Sequence[Labels] | FrameSet, dt: Sequence[Labels] | None = 
                     r[f"{metric}_R40"] = ap_r40(cv["precision"])
             r = {k: r[k] for k in ("3d_R11", "3d_R40", "bev_R11", "bev_R40", "2d_R11",
                                    "aos_R11", "aos_R40")}
+            r["num_gt"] = int(curves["3d"]["n_gt"])
+            r["max_3d_R11"], r["max_3d_R40"] = perfect_ap(r["num_gt"])
             if return_curves:
                 r["curves"] = curves
             res[c] = r
@@ -487,5 +518,7 @@ def evaluate_vod(gt: Sequence[Labels] | FrameSet, dt: Sequence[Labels] | None = 
         res["mAP_3d_R40"] = sum(res[c]["3d_R40"] for c in classes) / n
         res["mAOS_R11"] = sum(res[c]["aos_R11"] for c in classes) / n
         res["mAOS_R40"] = sum(res[c]["aos_R40"] for c in classes) / n
+        res["max_mAP_3d_R11"] = sum(res[c]["max_3d_R11"] for c in classes) / n
+        res["max_mAP_3d_R40"] = sum(res[c]["max_3d_R40"] for c in classes) / n
         out[rname] = res
     return out
