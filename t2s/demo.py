@@ -23,6 +23,11 @@ import sys
 import time
 from pathlib import Path
 
+from . import workbench as wb
+from .io import atomic_write_json, atomic_write_text
+from .notebook_params import repo_root, resolve
+from .viz import plots
+
 #: the demo's time and size budget (measured stage times are written to demo/summary.*)
 BUDGET = {
     "frames": 500,            # synthetic frames (>= 500), 10 per street scene
@@ -43,11 +48,6 @@ def _stage(i: int, n: int, name: str, t0: float) -> None:
 def run_demo(out="demo", budget: dict | None = None, threads: int = 2) -> dict:
     """Run every stage into ``out``; returns the summary dict (also written to disk)."""
     import torch
-
-    from . import workbench as wb
-    from .io import atomic_write_json, atomic_write_text
-    from .notebook_params import repo_root, resolve
-    from .viz import plots
 
     b = {**BUDGET, **(budget or {})}
     out = resolve(out)

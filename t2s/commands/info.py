@@ -1,7 +1,9 @@
 """``t2s info ROOT [--radar R1 R3 R5] [--json FILE] [--limit N]``: statistics of a data root."""
 from __future__ import annotations
 
+from ..data.stats import collect_stats, format_stats
 from ..errors import DataError
+from ..io import atomic_write_json
 
 
 def add_arguments(parser) -> None:
@@ -15,8 +17,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..data.stats import collect_stats, format_stats
-    from ..io import atomic_write_json
     try:
         st = collect_stats(args.root, radars=args.radar, limit=args.limit)
     except DataError as e:

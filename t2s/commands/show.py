@@ -1,7 +1,9 @@
 """``t2s show ROOT FRAME [--sensors camera lidar radar] [--radar R1|R3|R5] [--out PNG]``."""
 from __future__ import annotations
 
+from ..data.vod import VoDRoot, best_radar
 from ..errors import DataError
+from ..viz.frame import BEV_RANGE, draw_frame, save_png
 
 SENSOR_ALIASES = {"camera": "camera", "c": "camera", "lidar": "lidar", "l": "lidar",
                   "radar": "radar", "r": "radar"}
@@ -23,8 +25,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..data.vod import VoDRoot, best_radar
-    from ..viz.frame import BEV_RANGE, draw_frame, save_png
     sensors = []
     for s in args.sensors:
         if s.lower() not in SENSOR_ALIASES:

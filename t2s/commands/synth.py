@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import time
 
+from ..data.synth.writer import SynthSpec, write_root
+from .outdir import removing_on_failure
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("out", help="output root (created; a partly written root is resumed)")
@@ -25,8 +28,6 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from ..data.synth.writer import SynthSpec, write_root
-    from .outdir import removing_on_failure
     if args.frames < 1:
         raise SystemExit("--frames must be at least 1")
     if args.frames > 99999:

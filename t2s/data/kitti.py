@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError, DataWarning
+from ..io import atomic_write_bytes
 
 VOD_CLASSES = (
     "Car", "Pedestrian", "Cyclist", "rider", "bicycle", "bicycle_rack", "human_depiction",
@@ -33,7 +34,6 @@ RADAR_RECORD = 7   # x, y, z, RCS, v_r, v_r_compensated, time
 @dataclass
 class Labels:
     """Objects of one label file, as parallel arrays (N = number of objects)."""
-
     name: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))  # (N,) str
     truncated: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) VoD: moving flag
     occluded: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (N,)
@@ -239,5 +239,4 @@ def read_points(path, record: int, drop_nonfinite: bool = True) -> np.ndarray:
 
 
 def write_points(path, points) -> None:
-    from ..io import atomic_write_bytes
     atomic_write_bytes(path, np.ascontiguousarray(points, dtype=np.float32).tobytes())

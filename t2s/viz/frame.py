@@ -16,7 +16,8 @@ import textwrap
 import numpy as np
 from matplotlib.colors import Normalize
 
-from ..geometry import box_corners, project_to_image, transform_points
+from ..geometry import box_corners, project_to_image, radar_to_lidar_transform, transform_points
+from ..io import atomic_write_bytes
 from .canvas import new_figure, to_png
 
 BEV_RANGE = (0.0, 51.2, -25.6, 25.6)  # x_min, x_max, y_min, y_max (m, LiDAR frame)
@@ -144,7 +145,6 @@ def draw_bev(ax, frame, sensors, bev_range=BEV_RANGE, arrow_seconds=1.0):
 
 
 def _radar_origin_lidar(frame) -> np.ndarray:
-    from ..geometry import radar_to_lidar_transform
     if frame.calib_radar is None:
         return np.zeros(3)
     T = radar_to_lidar_transform(frame.calib_radar.sensor_to_cam, frame.calib_lidar.sensor_to_cam)
@@ -201,7 +201,6 @@ def save_png(fig, path, colours: int | None = 256) -> int:
     """
     from PIL import Image
 
-    from ..io import atomic_write_bytes
     data = to_png(fig, tight=False)
     if colours:
         im = Image.open(io.BytesIO(data)).convert("RGB")

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import box_corners
 from .canvas import subplots
 from .plots import BEV_RANGE, cue_label
 
@@ -111,7 +112,6 @@ def _bev_axes(ax, bev_range=BEV_RANGE):
 def _draw_boxes(ax, boxes, colour="w", lw=1.2):
     from matplotlib.patches import Polygon
 
-    from ..geometry import box_corners
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 7)
     if len(boxes):
         for c in box_corners(boxes)[:, :4, :2]:

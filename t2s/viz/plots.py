@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data.vod import VoDRoot
 from ..sensors import MODALITIES
 from .canvas import subplots
 
@@ -107,7 +108,6 @@ def dataset_records(root, split=None, limit: int | None = None, radar="R5") -> d
     Returns ``{"frames", "prompts", "cues", "classes" (per referred object), "xy_by_class"}``.
     ``limit`` caps the number of frames (first frames of the chosen split(s)).
     """
-    from ..data.vod import VoDRoot
     vr = root if isinstance(root, VoDRoot) else VoDRoot(root, radar=radar)
     ids = vr.ids if split is None else vr.splits[split]
     ids = list(ids)[:limit] if limit else list(ids)
