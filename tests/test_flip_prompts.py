@@ -150,6 +150,8 @@ def test_mirrored_sidecars_refer_to_the_same_objects_in_the_mirrored_scene(frame
     ("the car front-left of us and the van to our right", "the car front-right of us and the van to our left"),
     ("pedestrians on the left and right sidewalks", "pedestrians on the right and left sidewalks"),
     ("the truck right behind the car on the right", "the truck right behind the car on the left"),
+    ("a car on the right turning left at the junction", "a car on the left turning right at the junction"),
+    ("cars parked on both left and right sides", "cars parked on both right and left sides"),
     ("the car right ahead on our path, right now", "the car right ahead on our path, right now"),
     ("the cyclist who has the right of way", "the cyclist who has the right of way"),
     ("the bright car, the cleft, leftover cones", "the bright car, the cleft, leftover cones"),
@@ -169,6 +171,8 @@ def test_side_words_are_swapped_whole_word_and_case_preserving(text, mirrored):
     "the car heading west",                     # a fixed frame the mirror changes
     "the wheel turning clockwise",
     "the car turning left now",                 # "turning right now": "immediately"?
+    "the pedestrian coming right at us",        # "directly at us"
+    "a cyclist crossing right in front of us",
 ])
 def test_ambiguous_side_words_are_not_rewritten_and_the_sample_is_not_flipped(text, frames):
     from t2s.data.flip import flip_prompt, mirror_text

@@ -20,9 +20,11 @@ Which occurrences of ``left`` / ``right`` name a side (a documented rule, :func:
 ``right`` is an adverb in "right now", "right away", "all right", "right of way" and before
 a place word ("right behind the bus", "right in front of us"): kept as it is.  A word names
 a side when the next word makes it one ("left side", "right-hand", "left of", "left turn",
-"right lane"), when a motion verb precedes it ("turning left", "veers right"), or a
-determiner, possessive or preposition ("the left", "our right", "to the left", "front-left",
-"the ego's left"), or it follows "and" / "or" after another side word ("left and right").
+"right lane"), when a turning verb precedes it ("turning left at the junction"), another
+motion verb not followed by a place word ("walking left"; "coming right at us" is
+ambiguous), a determiner, possessive or preposition ("the left", "our right", "to the
+left", "front-left", "the ego's left", "both left"), or it follows "and" / "or" after
+another side word ("left and right").
 Any other occurrence is *ambiguous* ("the car that left", "the only one left", "Right,
 ...") and so are words tied to a fixed frame that a mirror changes in a way the text cannot
 say (compass directions, clockwise): the prompt of such a frame is not rewritten and the
@@ -69,10 +71,14 @@ _SIDE_NEXT = frozenset(
     "pavement pavements footpath cycle bike bicycle parking shoulder edge curb kerb corner "
     "half part portion flank wing indicator indicators blinker blinkers signal door doors "
     "mirror bay bays".split())
-# a motion verb before it: "turning left", "veers right"
-_MOTION = frozenset(
+# a turning verb before it: "turning left", "veers right" (a side even before a place word:
+# "turning right at the junction")
+_TURN = frozenset(
     "turn turns turning turned veer veers veering veered swerve swerves swerving swerved "
-    "steer steers steering steered bear bears bearing go goes going went keep keeps keeping "
+    "steer steers steering steered".split())
+# another motion verb: "walking left"; "coming right at us" is "directly at us"
+_MOTION = _TURN | frozenset(
+    "bear bears bearing go goes going went keep keeps keeping "
     "kept stay stays staying move moves moving moved head heads heading headed merge merges "
     "merging merged pull pulls pulling pulled cut cuts cutting drift drifts drifting drifted "
     "look looks looking looked face faces facing faced point points pointing pointed lean "
@@ -81,7 +87,7 @@ _MOTION = frozenset(
 # a determiner, possessive or preposition before it: "the left", "to the right", "front-left"
 _BEFORE = frozenset(
     "the our your their its his her my a to on from at toward towards far front rear back "
-    "upper lower top bottom hard sharp slight slightly extreme very".split())
+    "both either upper lower top bottom hard sharp slight slightly extreme very".split())
 # "right" as an adverb before a place word: "right behind the bus", "right in front of us"
 _PLACE_NEXT = frozenset(
     "ahead behind in next beside by at after before under over above below into through up "
@@ -116,6 +122,8 @@ def _read_as(w: str, prev: str, prev2: str, nxt: str, nxt2: str) -> tuple[str, s
     if nxt in _SIDE_NEXT:
         return "side", f"before '{nxt}'"
     place = w == "right" and nxt in _PLACE_NEXT
+    if prev in _TURN:
+        return "side", f"after '{prev}'"
     if prev in _MOTION:
         return ("ambiguous", f"'{prev} right {nxt}'") if place else ("side", f"after '{prev}'")
     if prev in _BEFORE or prev.endswith("'s"):
