@@ -308,3 +308,25 @@ def test_heatmap_resize_then_project_equals_project_then_resize():
                init.proj["radar"].bias]
         for x, y in zip(torch.autograd.grad(logit.sum(), wrt), torch.autograd.grad(old.sum(), wrt)):
             torch.testing.assert_close(x, y, **F32)
+
+
+# -- optimiser: fused AdamW ---------------------------------------------------------------------
+def test_fused_adamw_equals_the_per_tensor_loop():
+    from types import SimpleNamespace
+
+    from t2s.engine.train import build_optimizer
+    torch.manual_seed(10)
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3), torch.nn.Flatten(), torch.nn.Linear(8 * 36, 5))
+    twin = copy.deepcopy(net)
+    opt = build_optimizer(net, SimpleNamespace(lr=1e-2, weight_decay=1e-2))
+    assert opt.defaults["fused"]
+    ref = torch.optim.AdamW(twin.parameters(), lr=1e-2, weight_decay=1e-2, foreach=False)  # 7de488b
+    g = torch.Generator().manual_seed(11)
+    for _ in range(5):
+        x = torch.randn(4, 3, 8, 8, generator=g)
+        for m, o in ((net, opt), (twin, ref)):
+            o.zero_grad()
+            m(x).square().mean().backward()
+            o.step()
+    for p, q in zip(net.parameters(), twin.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-6)

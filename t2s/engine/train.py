@@ -30,11 +30,13 @@ Log (``RUN_DIR/log.jsonl``), one JSON object a line, ``"event"`` one of ``start`
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import math
 import os
 import random
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -112,6 +114,23 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def keep_freed_memory() -> None:
+    """glibc only: serve blocks up to 32 MiB from the heap and keep freed memory for reuse.
+
+    By default every tensor over about 128 KiB is a fresh ``mmap`` that is unmapped when freed,
+    so each step page-faults (and zeroes) all of its large activations and gradients again;
+    kept, they are reused.  Values are unchanged; the process keeps its peak memory.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 32 * 2 ** 20)      # M_MMAP_THRESHOLD (glibc's maximum)
+        libc.mallopt(-1, 2 ** 30)           # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):       # not glibc
+        pass
+
+
 def set_determinism(deterministic: bool, num_threads: int) -> None:
     if deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
@@ -128,7 +147,12 @@ def build_optimizer(model: torch.nn.Module, tcfg) -> torch.optim.Optimizer:
     Weight decay is applied to every trainable parameter, as mmdet3d's FUTR3D configs do.
     """
     params = [p for p in model.parameters() if p.requires_grad]
-    return torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    # the fused kernel (one pass per tensor, CPU and CUDA): the same update up to float rounding
+    # (tests/test_speed_equivalence.py), several times faster than the per-tensor loop on CPU
+    fused = bool(params) and all(p.dtype == torch.float32 and p.device.type in ("cpu", "cuda")
+                                 for p in params)
+    return torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay,
+                             fused=fused or None)
 
 
 def lr_factor(step: int, total: int, scheduler: str, warmup: int, milestones=()) -> float:
@@ -377,6 +401,7 @@ def _train(cfg: Config, out_dir, resume, progress, evaluate_fn, keep_model,
     tcfg = cfg.train
     dist = setup_distributed(tcfg.device)
     set_determinism(tcfg.deterministic, tcfg.num_threads)
+    keep_freed_memory()
     seed_everything(tcfg.seed + dist.rank)
     signals.rank = dist.rank
     ckpt_path = out_dir / "checkpoint"
