@@ -7,6 +7,12 @@ caps, see :func:`t2s.eval.notes.capped_notes`).
 """
 from __future__ import annotations
 
+from ..config import ConfigError
+from ..engine.checkpoint import CheckpointError, resolve_checkpoint
+from ..engine.infer import evaluate_checkpoint
+from ..errors import DataError
+from .outdir import staged_output
+
 
 def add_arguments(p):
     p.add_argument("checkpoint", help="checkpoint file (RUN_DIR/checkpoint) or run folder")
@@ -27,12 +33,6 @@ def add_arguments(p):
 
 def run(args) -> int:
     import sys
-
-    from ..config import ConfigError
-    from ..engine.checkpoint import CheckpointError, resolve_checkpoint
-    from ..engine.infer import evaluate_checkpoint
-    from ..errors import DataError
-    from .outdir import staged_output
 
     try:
         # written into a temporary folder, moved into place once complete (a failed run

@@ -17,7 +17,12 @@ from __future__ import annotations
 
 import warnings
 
+from ..data.vod import read_pixel_scale, root_of
 from ..errors import DataError
+from ..eval.kitti_io import load_folders
+from ..eval.notes import capped_notes
+from ..eval.vod_protocol import MIN_HEIGHT, evaluate_vod
+from ..io import atomic_write_json
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 
@@ -67,8 +72,6 @@ def height_rule(gt_dir, min_height=None, pixel_scale=None) -> dict:
     ``min_height`` (px) wins; else ``40 * pixel_scale``; else the pixel scale of the root that
     holds ``gt_dir`` (``synth.json``, :func:`t2s.data.vod.read_pixel_scale`), 1.0 without one.
     """
-    from ..data.vod import read_pixel_scale, root_of
-    from ..eval.vod_protocol import MIN_HEIGHT
     if min_height is not None and pixel_scale is not None:
         raise DataError("give --min-height or --pixel-scale, not both")
     if min_height is not None:
@@ -105,9 +108,6 @@ def describe_height_rule(rule: dict) -> str:
 
 
 def run(args) -> int:
-    from ..eval.kitti_io import load_folders
-    from ..eval.vod_protocol import evaluate_vod
-    from ..io import atomic_write_json
     frames = None
     try:
         if args.frames:
@@ -131,7 +131,6 @@ def run(args) -> int:
           f"predicted boxes" + (f" ({len(missing)} frames without predictions)" if missing else ""))
     print(describe_height_rule(rule))
     print(format_table(res))
-    from ..eval.notes import capped_notes
     capped = capped_notes(res)
     for line in capped:
         print(f"warning: {line}")

@@ -10,6 +10,8 @@ are read against that ceiling, not against 100.
 """
 from __future__ import annotations
 
+from .vod_protocol import CLASSES, UNCAPPED_GT
+
 
 def prediction_notes(records, score_threshold: float, what: str = "") -> list[str]:
     """Notes on one prediction set (records of :func:`t2s.engine.infer.predict`)."""
@@ -31,7 +33,6 @@ def capped_notes(scores: dict, regions=("EAA", "DCA"), classes=None) -> list[str
     ``scores`` holds region dicts of :func:`t2s.eval.vod_protocol.evaluate_vod` (with their
     ``num_gt`` and ``max_3d_R11`` / ``max_3d_R40``); every line contains "capped".
     """
-    from .vod_protocol import CLASSES, UNCAPPED_GT
     out = []
     for reg in regions:
         res = scores.get(reg)
