@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -35,11 +36,21 @@ def ensure_synthetic(root, frames: int, seed: int = 0, image_scale: float = 0.25
     skipped by the generator, so a complete root costs only a check.
 
     A root written earlier with at least ``frames`` frames is kept with its own parameters
-    (a bigger set serves a smaller request).
+    (a bigger set serves a smaller request).  A root of another generator version (an older
+    t2s wrote it) is written anew: its generated folders and ``synth.json`` are removed first.
     """
-    from .data.synth.writer import SynthSpec, spec_params
+    from .data.synth.writer import SynthSpec, spec_params, version_problem
     root = resolve(root)
     meta = synthetic_meta(root)
+    if meta and version_problem(meta):   # written by an older t2s: write it anew, same size
+        log(f"[data] {root / 'synth.json'}: {version_problem(meta).split(';')[0]}; writing it anew")
+        for name in ("lidar", "radar", "radar_3frames", "radar_5frames", "synth.json"):
+            p = root / name
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink(missing_ok=True)
+        meta = meta if int(meta.get("frames", 0)) >= frames else None
     spec = SynthSpec(frames=frames, seed=seed, image_scale=image_scale)
     if meta and int(meta.get("frames", 0)) >= frames:
         spec = SynthSpec(frames=int(meta["frames"]), seed=int(meta.get("seed", seed)),

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import count_points_in_boxes, radar_to_lidar_transform, transform_points
+from ..geometry import (count_points_in_boxes, points_in_boxes, radar_to_lidar_transform,
+                        transform_points)
 from .vod import RADAR_FOLDERS, VoDRoot
 
 SENSOR_COLUMNS = ("R1", "R3", "R5", "LiDAR")
@@ -176,4 +177,109 @@ def format_stats(st: dict) -> str:
     for k, v in st["objects_per_class"].items():
         lines.append(f"  {k:<16} {v}")
     lines.append(format_table2(st["table2"], PAPER_TABLE2))
+    return "\n".join(lines)
+
+
+# ----- radar against the real frames -----------------------------------------------------------
+RADAR_MARGIN = 0.3          # m added to each box side for the in-box radar returns (as REFERENCE §10)
+MOVING_CLUTTER = 0.5        # m/s of |v_r_compensated|: a return outside every box that moves
+RADAR_CLASSES = ("Car", "Pedestrian", "Cyclist")
+
+
+def radar_frame_stats(radar, radar_xyz_lidar, boxes, classes, margin: float = RADAR_MARGIN) -> dict:
+    """Radar returns of one scan against the frame's labelled boxes.
+
+    ``radar`` (M, 7) ``[x y z RCS v_r v_r_comp time]``, ``radar_xyz_lidar`` (M, 3) the same
+    returns in the LiDAR frame, ``boxes`` (K, 7) every labelled object (LiDAR frame),
+    ``classes`` (K,).  Returns per class the in-box RCS values and returns per object, and the
+    frame's RCS, the returns outside every box and their compensated velocity.
+    """
+    classes = np.asarray(classes, dtype=object)
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7).copy()
+    b[:, 3:6] += 2 * margin
+    inside = points_in_boxes(radar_xyz_lidar, b) if len(b) else np.zeros((len(radar), 0), bool)
+    out = {"rcs": radar[:, 3].astype(np.float64), "n": len(radar),
+           "range": np.hypot(radar_xyz_lidar[:, 0], radar_xyz_lidar[:, 1]),
+           "outside": ~inside.any(1), "v_comp": radar[:, 5].astype(np.float64), "classes": {}}
+    for c in RADAR_CLASSES + ("Pedestrian+Cyclist",):
+        cols = np.isin(classes.astype(str), c.split("+"))
+        if not cols.any():
+            continue
+        m = inside[:, cols].any(1)
+        out["classes"][c] = {"rcs": out["rcs"][m], "per_object": inside[:, cols].sum(0)}
+    return out
+
+
+def radar_stats(root, limit=None, frames=None) -> dict:
+    """RCS inside the boxes against the frame, returns per object, moving clutter, returns per
+    scan: what issue 12 compares between View-of-Delft and our radar (single scan, ``radar/``).
+
+    Boxes are every labelled object (``label_all`` when the root has it, else ``label_2``;
+    View-of-Delft's own ``label_2`` holds every object).  Per class: ``rcs_vs_frame`` is the
+    mean over frames of (mean in-box RCS - the frame's mean RCS) in dB, ``rcs_positive`` the
+    share of in-box returns with RCS > 0 dBsm, ``per_object`` the mean returns per box.
+    ``frames``: an iterable of :func:`radar_frame_stats` results instead of a root.
+    """
+    if frames is None:
+        vr = root if isinstance(root, VoDRoot) else VoDRoot(root, radar="R1")
+        if vr.radar != "R1":
+            vr = VoDRoot(vr.root, radar="R1")
+        recs = []
+        for fid, s in _frame_ids(vr, None, limit):
+            f = vr.frame(fid, s)
+            boxes = f.all_boxes if f.all_boxes is not None else f.boxes
+            names = f.all_labels.name if f.all_labels is not None else f.classes
+            recs.append(radar_frame_stats(f.radar, f.radar_lidar[:, :3], boxes, names))
+    else:
+        recs = list(frames)
+    if not recs:
+        raise ValueError("radar_stats: no frames")
+    rcs_all = np.concatenate([r["rcs"] for r in recs])
+    out_mask = np.concatenate([r["outside"] for r in recs])
+    v_out = np.concatenate([r["v_comp"][r["outside"]] for r in recs])
+    res = {"frames": len(recs), "returns_per_scan": float(np.mean([r["n"] for r in recs])),
+           "frame_rcs_mean": float(np.mean([r["rcs"].mean() for r in recs if r["n"]])),
+           "outside_rcs_positive": float(np.mean(rcs_all[out_mask] > 0)) if out_mask.any() else None,
+           "moving_clutter": float(np.mean(np.abs(v_out) > MOVING_CLUTTER)) if len(v_out) else None,
+           "range_median": float(np.median(np.concatenate([r["range"] for r in recs]))),
+           "classes": {}}
+    for c in RADAR_CLASSES + ("Pedestrian+Cyclist",):
+        rows = [(r["classes"][c], r["rcs"].mean()) for r in recs if c in r["classes"]]
+        if not rows:
+            continue
+        rel = [e["rcs"].mean() - fm for e, fm in rows if len(e["rcs"])]
+        rcs = np.concatenate([e["rcs"] for e, _ in rows])
+        res["classes"][c] = {
+            "objects": int(sum(len(e["per_object"]) for e, _ in rows)),
+            "per_object": float(np.mean(np.concatenate([e["per_object"] for e, _ in rows]))),
+            "returns": int(len(rcs)),
+            "rcs_vs_frame": float(np.mean(rel)) if rel else None,
+            "rcs_positive": float(np.mean(rcs > 0)) if len(rcs) else None}
+    return res
+
+
+def format_radar_table(columns: dict) -> str:
+    """A markdown table of :func:`radar_stats` results, one column per name in ``columns``."""
+    names = list(columns)
+
+    def num(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    rows = [("returns per scan", lambda s: num(s["returns_per_scan"], ".0f")),
+            ("frame mean RCS (dBsm)", lambda s: num(s["frame_rcs_mean"], ".1f")),
+            ("median range of returns (m)", lambda s: num(s["range_median"], ".1f")),
+            ("returns outside boxes with RCS > 0", lambda s: num(s["outside_rcs_positive"], ".0%")),
+            (f"moving clutter (outside boxes, abs(v_r_comp) > {MOVING_CLUTTER} m/s)",
+             lambda s: num(s["moving_clutter"], ".0%"))]
+    for c in RADAR_CLASSES + ("Pedestrian+Cyclist",):
+        rows.append((f"{c}: in-box RCS - frame mean (dB)",
+                     lambda s, c=c: num(s["classes"].get(c, {}).get("rcs_vs_frame"), "+.1f")))
+        rows.append((f"{c}: in-box returns with RCS > 0",
+                     lambda s, c=c: num(s["classes"].get(c, {}).get("rcs_positive"), ".0%")))
+        rows.append((f"{c}: returns per object (objects)",
+                     lambda s, c=c: "-" if c not in s["classes"] else
+                     f"{s['classes'][c]['per_object']:.1f} ({s['classes'][c]['objects']})"))
+    lines = ["| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for label, fn in rows:
+        lines.append(f"| {label} | " + " | ".join(fn(columns[n]) for n in names) + " |")
     return "\n".join(lines)

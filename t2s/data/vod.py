@@ -184,6 +184,11 @@ class VoDRoot:
         if not (self.lidar_dir / "training").is_dir():
             raise DataError(f"{self.lidar_dir / 'training'}: folder is missing "
                             f"(not a View-of-Delft root: expected lidar/training/velodyne ...)")
+        if (self.root / "synth.json").is_file():   # a synthetic root of another generator version
+            from .synth.writer import version_problem
+            problem = version_problem(_read_json(self.root / "synth.json"))
+            if problem:
+                raise DataError(f"{self.root / 'synth.json'}: {problem}")
         self.radar_found = {k: (self.root / v / "training" / "velodyne").is_dir()
                             for k, v in RADAR_FOLDERS.items()}
         if self.radar is not None and not self.radar_found[self.radar]:

@@ -13,9 +13,21 @@ A *meaning* is ``{"classes": [cls], "filters": [{"cue", "attr", "op", "value"}, 
 referred set is **every** candidate object of the class that passes all filters
 (:func:`referred_mask`).  Candidates are the annotated objects that are visible (``visible``
 in the objects sidecar: enough LiDAR returns to be seen at all).  A prompt's required cues
-are the cues of its filters, and every filter is necessary: for each one the scene holds a
-same-class candidate that passes all the *other* filters but not this one (a distractor that
-only this cue separates), checked by :func:`necessary`.
+are the cues of its filters, and every filter is *required* (:func:`required`):
+
+* it is necessary: the scene holds a same-class candidate that passes all the *other*
+  filters but not this one (a distractor that only this filter excludes);
+* no other sensor already tells the referred objects from the distractors it excludes.  A
+  radar or camera filter counts only when one of its excluded distractors is a *LiDAR twin*
+  of a referred object: the same lane or band, side, heading sector, size class, distance
+  band and height class (:func:`lidar_signature`), so that nothing the LiDAR sees separates
+  the two and only motion (or colour) does.  A LiDAR filter counts only when one of its
+  excluded distractors has a referred object's colour (what the camera alone shows), so
+  that the image's colours do not already answer it.
+
+A filter without such a twin would be a cue that the prompt does not need (moving cars in
+the lane against parked ones in the bay: the lane answers it), so the sampler drops that
+meaning and draws another.
 
 The text is written from a small grammar (lead-ins, determiners, class synonyms, several
 paraphrases per filter, clause orders, question and statement forms, neutral tails) so that
@@ -34,15 +46,20 @@ ATTRS = {"camera": ("colour",), "lidar": ("distance", "side", "lane", "size", "h
 # required-cue mix of the paper (REFERENCE.md §1); the rest split over C, R, C+R
 PAPER_CUE_MIX = {("lidar",): 0.317, ("lidar", "radar"): 0.207, ("camera", "lidar"): 0.184,
                  ("camera", "lidar", "radar"): 0.029}
-# proposal weights used by the generator (tuned once so that the realised mix lands near the
-# paper's; combinations that fail in a scene fall through to the next draw)
-PROPOSAL = {("lidar",): 0.2, ("lidar", "radar"): 0.22, ("camera", "lidar"): 0.2,
-            ("camera", "lidar", "radar"): 0.16, ("camera",): 0.08, ("radar",): 0.07,
+# proposal weights used by the generator (tuned once, for generator version 2, so that the
+# realised mix lands as near the paper's as the tag rule allows: it passes fewer radar prompts
+# than the paper's mix holds; combinations that fail in a scene fall through to the next draw)
+PROPOSAL = {("lidar",): 0.12, ("lidar", "radar"): 0.4, ("camera", "lidar"): 0.12,
+            ("camera", "lidar", "radar"): 0.1, ("camera",): 0.03, ("radar",): 0.15,
             ("camera", "radar"): 0.05}
 CLASS_WEIGHTS = {"Car": 0.38, "Pedestrian": 0.25, "Cyclist": 0.29, "truck": 0.02,
                  "bicycle": 0.03, "rider": 0.03}
 APPROACH = 0.5      # m/s of absolute radial speed for approaching / receding
 SIDE_Y = 1.75       # m: |y| above this is left / right, else ahead
+# what the tag rule compares (module docstring): LiDAR-visible attributes, as classes
+LIDAR_VISIBLE = ("lane", "side", "heading", "size", "distance", "height")
+DISTANCE_BANDS = (15.0, 30.0)      # m: near / mid / far
+PERSON_CLASSES = ("Pedestrian", "Cyclist", "rider")
 
 
 # ----- attributes -----------------------------------------------------------------------------
@@ -76,7 +93,50 @@ def object_attributes(boxes, objects) -> dict:
         "speed": speed,
         "direction": direction,
         "candidate": np.array([bool(o.get("visible", True)) for o in objects], dtype=bool),
+        "heading": heading_sector(boxes[:, 6]),
     }
+
+
+def heading_sector(yaw) -> np.ndarray:
+    """Heading of a LiDAR box in four sectors: along (+x), against (-x), leftward, rightward."""
+    yaw = (np.asarray(yaw, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
+    a = np.abs(yaw)
+    out = np.where(a <= np.pi / 4, "along", np.where(a >= 3 * np.pi / 4, "against",
+                   np.where(yaw > 0, "leftward", "rightward")))
+    return out.astype(object)
+
+
+def size_class(size) -> np.ndarray:
+    s = np.asarray(size, dtype=np.float64)
+    return np.where(s > 1.1, "large", np.where(s < 0.9, "small", "medium")).astype(object)
+
+
+def visible_classes(attrs: dict) -> dict:
+    """Each object's attributes as classes, as the tag rule compares them -> {name: (N,) str}.
+
+    LiDAR-visible: lane or band, side, heading sector, size class, distance band (near /
+    mid / far, :data:`DISTANCE_BANDS`), height class (people: short / mid / tall as the height
+    filters draw them); camera alone: colour.
+    """
+    if "_classes" in attrs:
+        return attrs["_classes"]
+    h = attrs["height"]
+    person = np.isin(attrs["class"].astype(str), PERSON_CLASSES)
+    height = np.where(~person, "-", np.where(h > 1.78, "tall", np.where(h < 1.66, "short", "mid")))
+    return {"lane": attrs["lane"].astype(str), "side": attrs["side"].astype(str),
+            "heading": attrs["heading"].astype(str), "size": size_class(attrs["size"]).astype(str),
+            "distance": np.digitize(attrs["distance"], DISTANCE_BANDS).astype(str),
+            "height": height.astype(str), "colour": attrs["colour"].astype(str)}
+
+
+def separated_by(attrs: dict, target, excluded, names=LIDAR_VISIBLE):
+    """The first attribute of ``names`` whose classes over the ``target`` objects and over the
+    ``excluded`` ones do not overlap (it alone tells them apart), or None."""
+    cl = visible_classes(attrs)
+    for name in names:
+        if not set(cl[name][target].tolist()) & set(cl[name][excluded].tolist()):
+            return name
+    return None
 
 
 def filter_mask(attrs: dict, f: dict) -> np.ndarray:
@@ -84,7 +144,7 @@ def filter_mask(attrs: dict, f: dict) -> np.ndarray:
     a = attrs[f["attr"]]
     op, v = f["op"], f["value"]
     if f["attr"] == "size":
-        a = np.where(a > 1.1, "large", np.where(a < 0.9, "small", "medium")).astype(object)
+        a = size_class(a)
     if op == "eq":
         return a == v
     if op == "in":
@@ -114,6 +174,26 @@ def necessary(attrs: dict, meaning: dict) -> list:
     full = referred_mask(attrs, meaning)
     return [bool((referred_mask(attrs, meaning, skip=k) & ~full).any())
             for k in range(len(meaning["filters"]))]
+
+
+def required(attrs: dict, meaning: dict) -> list:
+    """For each filter: is it needed, by a sensor that no other one stands in for? -> [bool]
+
+    Needed: it excludes a distractor.  Not stood in for: no LiDAR-visible attribute
+    (:data:`LIDAR_VISIBLE`) separates the referred objects from the distractors a radar or
+    camera filter excludes, and colour (what the camera alone shows) does not separate them
+    from those a LiDAR filter excludes.
+    """
+    target = referred_mask(attrs, meaning)
+    out = []
+    for k, f in enumerate(meaning["filters"]):
+        excluded = referred_mask(attrs, meaning, skip=k) & ~target
+        if not excluded.any() or not target.any():
+            out.append(False)
+            continue
+        names = ("colour",) if f["cue"] == "lidar" else LIDAR_VISIBLE
+        out.append(separated_by(attrs, target, excluded, names) is None)
+    return out
 
 
 def required_cues(meaning: dict) -> list:
@@ -180,14 +260,68 @@ def _filter_from_anchor(rng, attrs, i, cue):
     return None
 
 
+_TWIN_KEYS = ("lane", "side", "heading", "size", "height")   # distance: the filters pick it
+
+
+def _twin_partners(attrs, members, combo):
+    """(anchor, partner) pairs of same-class members with the same lane, side, heading, size
+    and height class that differ in what the combination's radar or camera cue reads: the
+    anchors whose filters can pass the tag rule.  None for LiDAR-only combinations."""
+    reads = [a for cue in combo if cue != "lidar" for a in ATTRS[cue]]
+    if not reads or len(members) < 2:
+        return None
+    cl = visible_classes(attrs)
+    key = np.array(["|".join(t) for t in zip(*[cl[k][members] for k in _TWIN_KEYS])])
+    diff = np.zeros((len(members), len(members)), dtype=bool)
+    for a in reads:
+        v = np.asarray(attrs[a][members]).astype(str) if a != "speed" else \
+            np.round(np.asarray(attrs[a][members], dtype=np.float64)).astype(str)
+        diff |= v[:, None] != v[None, :]
+    i, j = np.nonzero((key[:, None] == key[None, :]) & diff)
+    return np.stack([members[i], members[j]], axis=1)
+
+
+def _meaning_from_anchor(rng, attrs, cls, i, partner, combo, redraws: int = 6):
+    """A meaning of the combination's cues whose filters the anchor i passes and which are
+    all required, or None.  Radar and camera filters come first; a LiDAR filter is redrawn
+    (up to ``redraws`` times) until the whole meaning passes the tag rule, which keeps the
+    twin ``partner`` (if any) among the distractors of the radar / camera filter."""
+    filters = []
+    for cue in [c for c in combo if c != "lidar"]:
+        f = _filter_from_anchor(rng, attrs, i, cue)
+        if f is None:
+            return None
+        filters.append(f)
+    if "lidar" not in combo:
+        meaning = {"classes": [cls], "filters": filters}
+        return meaning if all(required(attrs, meaning)) else None
+    for _ in range(redraws):
+        f = _filter_from_anchor(rng, attrs, i, "lidar")
+        if f is None:
+            return None
+        extra = []
+        if len(combo) == 1 and rng.random() < 0.25:
+            g = _filter_from_anchor(rng, attrs, i, "lidar")
+            if g is not None and g["attr"] != f["attr"]:
+                extra = [g]
+        if partner is not None and not filter_mask(attrs, f)[partner]:
+            continue
+        meaning = {"classes": [cls], "filters": [f] + extra + filters}
+        if all(required(attrs, meaning)):
+            return meaning
+    return None
+
+
 def sample_meaning(rng, attrs: dict, desired: int, tries: int = 40):
-    """A meaning with necessary filters whose referred set size is near ``desired``.
+    """A meaning with required filters whose referred set size is near ``desired``.
 
     Cue combinations are drawn from :data:`PROPOSAL`; a combination that no anchor object
     supports in this scene is dropped and the next is drawn.  Returns (meaning, mask) or
     (None, None) when the scene allows no valid prompt.
     """
     cand = attrs["candidate"]
+    if "_classes" not in attrs:
+        attrs = dict(attrs, _classes=visible_classes(attrs))
     classes = [c for c in CLASS_WEIGHTS if (cand & (attrs["class"] == c)).sum() >= 2]
     if not classes:
         return None, None
@@ -202,27 +336,22 @@ def sample_meaning(rng, attrs: dict, desired: int, tries: int = 40):
             cw = np.array([CLASS_WEIGHTS[c] for c in classes])
             cls = classes[rng.choice(len(classes), p=cw / cw.sum())]
             members = np.nonzero(cand & (attrs["class"] == cls))[0]
-            i = int(rng.choice(members))
-            filters = []
-            for cue in combo:
-                f = _filter_from_anchor(rng, attrs, i, cue)
-                if f is None:
-                    break
-                filters.append(f)
-                if cue == "lidar" and len(combo) == 1 and rng.random() < 0.25:
-                    g = _filter_from_anchor(rng, attrs, i, cue)
-                    if g is not None and g["attr"] != f["attr"]:
-                        filters.append(g)
+            pairs = _twin_partners(attrs, members, combo)
+            if pairs is not None:
+                if not len(pairs):
+                    continue        # no twin in this class: the tag rule cannot pass
+                i, partner = (int(v) for v in pairs[rng.integers(len(pairs))])
             else:
-                meaning = {"classes": [cls], "filters": filters}
-                if not all(necessary(attrs, meaning)):
-                    continue
-                mask = referred_mask(attrs, meaning)
-                score = abs(int(mask.sum()) - desired)
-                if best is None or score < best[0]:
-                    best = (score, meaning, mask)
-                if score == 0:
-                    break
+                i, partner = int(rng.choice(members)), None
+            meaning = _meaning_from_anchor(rng, attrs, cls, i, partner, combo)
+            if meaning is None:
+                continue
+            mask = referred_mask(attrs, meaning)
+            score = abs(int(mask.sum()) - desired)
+            if best is None or score < best[0]:
+                best = (score, meaning, mask)
+            if score == 0:
+                break
         if best is not None:
             return best[1], best[2]
     return None, None
@@ -236,10 +365,10 @@ def desired_count(rng) -> int:
 # ----- text -----------------------------------------------------------------------------------
 _NOUNS = {
     "Car": (["car", "vehicle", "passenger car", "automobile"], ["cars", "vehicles", "passenger cars", "automobiles"]),
-    "Pedestrian": (["pedestrian", "person on foot", "person walking around", "pedestrian"],
+    "Pedestrian": (["pedestrian", "person on foot", "pedestrian", "pedestrian"],
                    ["pedestrians", "people on foot", "pedestrians", "persons on foot"]),
-    "Cyclist": (["cyclist", "bike rider", "person riding a bicycle", "cyclist"],
-                ["cyclists", "bike riders", "people riding bicycles", "cyclists"]),
+    "Cyclist": (["cyclist", "bike rider", "person on a bicycle", "cyclist"],
+                ["cyclists", "bike riders", "people on bicycles", "cyclists"]),
     "truck": (["truck", "lorry"], ["trucks", "lorries"]),
     "bicycle": (["bicycle", "bike"], ["bicycles", "bikes"]),
     "rider": (["rider", "person on a bike"], ["riders", "people on bikes"]),
@@ -253,14 +382,16 @@ _LANE_TEXT = {
     "sidewalk_right": ["on the right sidewalk", "on the pavement to the right"],
     "parking_left": ["in the parking bay on the left", "in the left parking lane"],
     "parking_right": ["in the parking bay on the right", "in the right parking lane"],
-    "crossing": ["on the crossing ahead", "at the pedestrian crossing"],
-    "cross_street": ["on the side street", "in the cross street ahead"],
+    "crossing": ["on the pedestrian crossing", "at the pedestrian crossing"],
+    "cross_street": ["on the side street", "in the cross street"],
 }
 _LEADS = ["Find", "Locate", "Please find", "Point out", "Show me", "Detect", "Can you find",
           "I am looking for", "Identify", "Please locate", "Mark", "Help me find", "Search for"]
-_TAILS = ["in front of our car", "in this scene", "ahead of us", "in the current frame",
-          "around the ego vehicle", "in the view of the front camera", "on this street",
-          "near the road we are on", "that you can see right now", "from where we are now"]
+# neutral tails: they name no side, distance, direction or motion (a cue word in filler would
+# read as a cue that the meaning does not hold; tests/test_synth_v2.py checks the words)
+_TAILS = ["in this scene", "in the current frame", "in this picture", "on this street",
+          "at this moment", "in the sensor data", "in this snapshot", "in the data of this frame",
+          "in these readings", "for me", "if you can", "in this recording"]
 
 
 def _num(v):
@@ -288,7 +419,7 @@ def _phrase(rng, f, plural, cls):
         if op == "about":
             return None, str(rng.choice([f"about {_num(v)} {m} away", f"roughly {_num(v)} {m} from us",
                                          f"at a distance of around {_num(v)} {m}",
-                                         f"approximately {_num(v)} {m} ahead"]))
+                                         f"approximately {_num(v)} {m} from us"]))
         if op == "between":
             return None, str(rng.choice([f"between {_num(v[0])} and {_num(v[1])} {m} away",
                                          f"somewhere {_num(v[0])} to {_num(v[1])} {m} from us",
@@ -301,7 +432,7 @@ def _phrase(rng, f, plural, cls):
     if attr == "side":
         if v == "ahead":
             return None, str(rng.choice(["straight ahead of us", "directly in front of us",
-                                         "right ahead on our path"]))
+                                         "straight ahead on our path"]))
         return None, str(rng.choice([f"on the {v}", f"on our {v} side", f"to the {v}",
                                      f"on the {v}-hand side"]))
     if attr == "lane":
@@ -338,7 +469,7 @@ def _phrase(rng, f, plural, cls):
             return None, str(rng.choice(["moving away from us", "heading away from the ego car",
                                          "driving off away from us" if cls in ("Car", "truck") else "going away from us"]))
         return None, str(rng.choice(["crossing our path", "moving across the road",
-                                     "passing across in front of us"]))
+                                     "passing across the street"]))
     raise ValueError(f"no phrase for filter {f}")
 
 

@@ -4,26 +4,36 @@ The radar sits where VoD's does (the template rig in :mod:`t2s.data.synth.rig`: 
 of the LiDAR and 1.15 m lower, in the front bumper).  Per scan:
 
 * every object in the radar's field of view gets ``n ~ Poisson(lambda)`` detections, with
-  ``lambda`` set by its class's radar cross-section (RCS) and falling with range (fewer
-  resolution cells cover a far object).  Each detection is a random point of the object's
+  ``lambda`` set by its class and falling with range (fewer resolution cells cover a far
+  object).  Each detection is a random point of the object's
   shape; a ray from the radar to it must reach the object first (occlusion), and the
   detection lies where that ray enters the object's surface (for the open frames of bicycles
   and cyclists: at the sampled point itself, as wheels and frame reflect all along them);
-* clutter: returns from the ground, facades and poles, plus a few ghost (multipath) points;
+* clutter: returns from the ground, facades and poles, along rays concentrated around the
+  boresight and the horizon (as VoD's returns are), plus a few ghost (multipath) points;
 * positions get range / azimuth / elevation noise (elevation is the radar's weak axis);
 * ``v_r`` is the radial component of the velocity relative to the ego and
   ``v_r_compensated`` that of the absolute velocity (both as range rate: positive = moving
-  away), plus noise; ``RCS`` in dBsm around the class value; ``time`` the scan index.
+  away), plus noise; ``time`` the scan index;
+* ``RCS`` (dBsm) is what passes the detection threshold at that range: a level rising with
+  range (``RadarConfig.rcs_level``: -23 dBsm at 7 m, +25 dB a decade, at most -5 dBsm) plus
+  a small class offset and a spread, the same law for objects and background.  Objects are
+  therefore no brighter than the rest of the scan: radar is a sparse motion sensor here, as
+  in View-of-Delft, not a bright-object detector.
 
 Accumulated files (3 and 5 scans) add earlier scans: at scan -k (``k * scan_dt`` seconds
 earlier) objects and ego are moved back along their velocities, the scan is simulated there
 and brought into the current radar frame by the (slightly imperfect) ego odometry, as VoD's
 accumulated folders are.  Moving objects therefore leave trails behind their current box.
 
-Calibration (a choice, frozen once tuned): the per-class detection rates, the position noise,
-the odometry error and ``scan_dt`` were set once so that the mean radar points per referred
-Car / Pedestrian / Cyclist box for 1, 3 and 5 scans fall within a factor 1.5 of the paper's
-Table 2.  ``scan_dt`` = 0.15 s is longer than one period of VoD's ~13 Hz radar: with a single
+Calibration (a choice, frozen once tuned; generator version 2): the per-class detection
+rates, the position noise, the odometry error and ``scan_dt`` were set so that the mean radar
+points per referred Car / Pedestrian / Cyclist box for 1, 3 and 5 scans fall within a factor
+1.5 of the paper's Table 2.  The RCS law, the clutter rate and the spread of the clutter rays
+were set against the two real frames of ``../shared/vod_example`` (single scan: returns per
+scan, frame mean RCS, share of returns with RCS > 0 inside and outside the boxes, in-box RCS
+of pedestrians and cyclists against the frame mean, moving clutter, median range;
+``benchmarks/radar_vs_vod.py``, the table in benchmarks/RESULTS.md).  ``scan_dt`` = 0.15 s is longer than one period of VoD's ~13 Hz radar: with a single
 sensor period the simulated 3- and 5-scan counts of cars and cyclists grow almost linearly,
 while the real ones grow far less (Cyclist 9.3 -> 11.3 -> 14.8).  Changing these constants
 changes the benchmark; do not tune them to a model's results.
@@ -37,12 +47,13 @@ import numpy as np
 from . import rays as R
 from .scene import Layout, Scene, snapshot
 
-# class -> (mean detections per scan at the reference range, mean RCS dBsm)
+# class -> (mean detections per scan at the reference range, RCS offset in dB from the
+# range-dependent level of every return, see RadarConfig.rcs_level)
 RCS_CLASS = {
-    "Car": (18.5, 8.0), "truck": (30.0, 16.0), "vehicle_other": (10.0, 7.0),
-    "Pedestrian": (7.6, -3.0), "Cyclist": (17.5, 2.0), "bicycle": (1.6, -2.0),
-    "bicycle_rack": (3.0, 2.0), "moped_scooter": (4.0, 1.0), "motor": (5.0, 3.0),
-    "human_depiction": (0.8, -8.0),
+    "Car": (18.0, 2.0), "truck": (30.0, 4.0), "vehicle_other": (10.0, 1.0),
+    "Pedestrian": (8.2, -3.0), "Cyclist": (20.0, -2.0), "bicycle": (1.6, -2.0),
+    "bicycle_rack": (3.0, -1.0), "moped_scooter": (4.0, -1.0), "motor": (5.0, 1.0),
+    "human_depiction": (0.8, -4.0),
 }
 
 
@@ -56,14 +67,31 @@ class RadarConfig:
     max_range: float = 100.0
     ref_range: float = 12.0          # m, where lambda equals the class value
     range_exponent: float = 0.8      # lambda ~ (ref_range / r) ** exponent (capped)
-    clutter: float = 240.0           # mean background returns per scan
-    ghost_fraction: float = 0.08
+    clutter: float = 200.0           # mean background returns per scan
+    clutter_azimuth_deg: float = 15.0   # spread of the background rays around the boresight
+    clutter_elevation_deg: tuple = (0.0, 0.8)   # mean, spread of their elevation
+    ghost_fraction: float = 0.05
     range_noise: float = 0.08        # m
     azimuth_noise_deg: float = 0.6
     elevation_noise_deg: float = 1.6
     velocity_noise: float = 0.08     # m/s
     odom_yaw_noise_deg: float = 0.2   # x sqrt(scan age): odometry error of old scans
     odom_xy_noise: float = 0.05     # m x sqrt(scan age)
+    # RCS (dBsm) of a return at range r: the level a detection needs to pass the threshold,
+    # rcs_near at rcs_near_range rising by rcs_slope dB a decade up to rcs_cap, plus the
+    # source's offset (RCS_CLASS; 0 for background) and Gaussian spread
+    rcs_near: float = -23.0
+    rcs_near_range: float = 7.0
+    rcs_slope: float = 25.0
+    rcs_cap: float = -5.0
+    rcs_spread_object: float = 7.0
+    rcs_spread_background: float = 12.0
+    rcs_ghost_offset: float = -4.0
+
+    def rcs_level(self, r):
+        r = np.maximum(np.asarray(r, dtype=np.float64), 1.0)
+        return np.minimum(self.rcs_near + self.rcs_slope * np.log10(r / self.rcs_near_range),
+                          self.rcs_cap)
 
 
 def _in_fov(points, origin, fwd, cfg):
@@ -114,8 +142,9 @@ def _one_scan(scene: Scene, t: float, T_r2l, rng, cfg: RadarConfig):
     n_g = rng.binomial(n_c, cfg.ghost_fraction)
     n_b = n_c - n_g
     m = 3 * n_b + 8
-    az = np.arctan2(fwd[1], fwd[0]) + rng.uniform(-1, 1, m) * np.radians(cfg.fov_deg)
-    el = np.radians(rng.uniform(-3.5, 6.0, m))
+    az_off = np.clip(rng.normal(0.0, cfg.clutter_azimuth_deg, m), -cfg.fov_deg, cfg.fov_deg)
+    az = np.arctan2(fwd[1], fwd[0]) + np.radians(az_off)
+    el = np.radians(np.clip(rng.normal(*cfg.clutter_elevation_deg, m), -8.0, 10.0))
     d_bg = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
     tgt = np.concatenate(targets) if targets else np.zeros((0, 3))
     own = np.concatenate(owners) if owners else np.zeros(0, dtype=np.int64)
@@ -135,8 +164,10 @@ def _one_scan(scene: Scene, t: float, T_r2l, rng, cfg: RadarConfig):
     det = np.where(open_frame[:, None], tgt, surface)
     xyz_list = [det[ok]]
     own = own[ok]
-    rcs_mean = np.array([RCS_CLASS[scene.objects[o].cls][1] for o in own]).reshape(-1)
-    rcs_list = [rcs_mean + rng.normal(0, 4.0, len(own))]
+    xyz_obj = det[ok]
+    off = np.array([RCS_CLASS[scene.objects[o].cls][1] for o in own]).reshape(-1)
+    rcs_list = [cfg.rcs_level(np.linalg.norm(xyz_obj - origin, axis=1)) + off
+                + rng.normal(0, cfg.rcs_spread_object, len(own))]
     vel_list = [snap.velocities[own].reshape(-1, 3)]
     own_list = [own]
     tb, kb, ob = tt[n_t:], kind[n_t:], hit_owner[n_t:]
@@ -144,7 +175,7 @@ def _one_scan(scene: Scene, t: float, T_r2l, rng, cfg: RadarConfig):
         (kb == R.KIND_GROUND) | (kb == R.KIND_WALL) | ((kb == R.KIND_PART) & (ob == -1)))
     sel = np.nonzero(bg)[0][:n_b]
     xyz_list.append(origin + d_bg[sel] * tb[sel, None])
-    rcs_list.append(rng.normal(-8.0, 6.0, len(sel)))
+    rcs_list.append(cfg.rcs_level(tb[sel]) + rng.normal(0, cfg.rcs_spread_background, len(sel)))
     vel_list.append(np.zeros((len(sel), 3)))
     own_list.append(np.full(len(sel), -1))
     if n_g:
@@ -152,7 +183,8 @@ def _one_scan(scene: Scene, t: float, T_r2l, rng, cfg: RadarConfig):
         gr = rng.uniform(5.0, 80.0, n_g)
         xyz_list.append(origin + np.stack([gr * np.cos(gaz), gr * np.sin(gaz),
                                            rng.uniform(-1.0, 3.0, n_g)], axis=1))
-        rcs_list.append(rng.normal(-12.0, 5.0, n_g))
+        rcs_list.append(cfg.rcs_level(gr) + cfg.rcs_ghost_offset
+                        + rng.normal(0, cfg.rcs_spread_background, n_g))
         gv = np.zeros((n_g, 3))
         gv[:, :2] = rng.normal(0, 3.0, (n_g, 2))
         vel_list.append(gv)

@@ -17,6 +17,36 @@ trunks) is shared by all sensors.
 Choice (the issue leaves it open): objects outside the camera's annotation region (behind
 the ego, outside the field of view, farther than 50 m) are simulated for every sensor but
 not labelled, like unannotated objects in View-of-Delft.
+
+Who stands still, and where (generator version 2).  Motion is not a function of position:
+cars stand in the lanes and move in the parking bays, cyclists stand at lights and ride
+against the flow, pedestrians walk and stand with the same headings.  The frequencies (the
+``P_*`` constants below) are rough shares of urban traffic, written down once and frozen;
+none was set from a model's results:
+
+* ``P_MAIN_RED = 0.5``: a two-phase signal gives each approach green for about half its
+  cycle (the usual split of signal-timing manuals such as the Highway Capacity Manual, less
+  the intergreen), so an intersection scene finds the main street on red half the time.  On
+  red both main-street lanes queue at their stop lines, a few cars roll up to the tails,
+  cyclists within 25 m of the stop line stand, and the side street moves; on green the
+  side-street traffic waits.
+* ``P_HELD_UP = 0.15``: cars in city traffic stand about a quarter of their driving time
+  (idle shares of urban drive cycles, e.g. about 25 % in WLTC's low-speed phase and a little
+  more in the Artemis urban cycle); with the junction scenes' red phases
+  (0.3 x 0.5) a lane elsewhere is held up in a queue with probability 0.15, so that about a
+  quarter of all lanes stand (0.15 + 0.7 x 0.15).
+* ``P_PARKING_MANOEUVRE = 0.12``: a row of about ten spaces in view, each turned over every
+  hour or two, with 15-30 s per manoeuvre (pulling out or in), holds a moving car a few
+  percent of the time; doubled for cars stopping to load or waiting for a space.
+* ``P_CYCLIST_WRONG_WAY = 0.07``: observation studies of one-way cycle tracks in the
+  Netherlands and Denmark count a few up to about ten percent of cyclists riding against
+  the flow; ``P_CYCLIST_STOPPED = 0.04`` away from red lights (waiting, giving way).
+* ``P_PED_MOVING = 0.65``: surveys of public-space use (pedestrian counts of the
+  public-life studies kind) find roughly a third of the people on a shopping street
+  standing or staying; walkers and standers share one heading mixture (``PED_HEADING``:
+  60 % along the street, 30 % across it, facing the road or the houses, 10 % any), so a
+  heading tells nothing about motion; those across it at a junction wait at the kerb facing
+  the road on green or walk over the crossing on red.
 """
 from __future__ import annotations
 
@@ -201,13 +231,51 @@ def _heading_velocity(yaw, speed):
     return np.array([np.cos(yaw) * speed, np.sin(yaw) * speed, 0.0])
 
 
+# ----- traffic: who stands still, and where ---------------------------------------------------
+# Frequencies of generator version 2 (frozen with it; where each comes from is in the module
+# docstring).  None was set from a model's results.
+P_MAIN_RED = 0.5            # intersection scenes: the main street's signal shows red
+P_HELD_UP = 0.15           # other streets: a lane's traffic stands in a queue
+P_EGO_IN_QUEUE = 0.5        # a queue in the ego lane: the ego waits in it (else it rolls up)
+P_EGO_STOPPED = 0.25        # free-flowing ego lane: the ego waits anyway (giving way, parking)
+P_PARKING_MANOEUVRE = 0.12  # a parking row in view holds a car pulling in or out
+P_SLOW_CAR = 0.1            # free-flowing traffic: a car slowing or turning (1-3 m/s)
+P_CYCLIST_WRONG_WAY = 0.07  # cyclists riding against the flow of their lane
+P_CYCLIST_STOPPED = 0.04    # cyclists standing away from a red light
+P_PED_MOVING = 0.65         # pedestrians walking (the rest stand: waiting, talking, looking)
+# pedestrian heading classes, the same for walking and standing ones: along the street,
+# across it (facing or turning from the road), anything else
+PED_HEADING = (("along", 0.6), ("across", 0.3), ("any", 0.1))
+JAM_GAP = (1.0, 3.0)        # m between queued cars (bumper to bumper)
+
+
+def _rider_of(rng, objs, i, lane):
+    c = objs[i]
+    rb = c.box0.copy()
+    rb[3] = min(c.box0[3], _size(rng, "rider")[0])
+    rb[5] = c.box0[5] * 0.92
+    rb[2] = -LIDAR_HEIGHT + c.box0[5] - rb[5] / 2.0
+    objs.append(SceneObject("rider", c.colour, rb, c.velocity.copy(), lane, parent=i, shape=False))
+
+
 def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float = 0.4) -> Scene:
-    """Sample one scene (layout, ego motion, objects, poles, lighting) from ``rng``."""
+    """Sample one scene (layout, signal phase, ego motion, objects, poles, lighting) from ``rng``."""
     kind = LAYOUTS[rng.choice(len(LAYOUTS), p=[0.45, 0.3, 0.25])]
     layout = make_layout(rng, kind)
-    ego_speed = 0.0 if rng.random() < 0.3 else rng.uniform(3.0, 10.0)
     duration = frames_per_scene * frame_dt
-    x_lo, x_hi = -8.0, ego_speed * duration + ANNOT_MAX_X + 8.0
+    junction = layout.cross_x is not None
+    main_red = junction and rng.random() < P_MAIN_RED
+    # stop lines (world x): ours before the junction, the oncoming lane's after it
+    stop_ego = layout.cross_x - layout.cross_width / 2 - 2.0 if junction else None
+    stop_onc = layout.cross_x + layout.cross_width / 2 + 2.0 if junction else None
+    queued = {"ego_lane": main_red or (not junction and rng.random() < P_HELD_UP),
+              "oncoming_lane": main_red or (not junction and rng.random() < P_HELD_UP)}
+    if queued["ego_lane"]:
+        ego_speed = 0.0 if rng.random() < P_EGO_IN_QUEUE else rng.uniform(1.5, 4.0)
+    else:
+        ego_speed = 0.0 if rng.random() < P_EGO_STOPPED else rng.uniform(3.0, 10.0)
+    ego_travel = ego_speed * duration
+    x_lo, x_hi = -8.0, ego_travel + ANNOT_MAX_X + 8.0
     objs: list[SceneObject] = []
 
     def free(box, margin=0.3):
@@ -221,44 +289,106 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
                 return False
         return True
 
-    def add(cls, x, y, yaw, vel, lane, tries_shift=True):
-        lwh = _size(rng, cls)
+    def add(cls, x, y, yaw, vel, lane, lwh=None):
+        lwh = _size(rng, cls) if lwh is None else lwh
         box = _box(x, y, lwh, yaw)
         if not free(box):
             return None
         objs.append(SceneObject(cls, _colour(rng, cls), box, np.asarray(vel, float), lane))
         return len(objs) - 1
 
-    # parked rows (cars, a few trucks/vehicle_other), bumper to bumper with gaps
+    def vehicle_cls():
+        return "Car" if rng.random() < 0.85 else ("truck" if rng.random() < 0.5 else "motor")
+
+    # parked rows (cars, a few trucks / vehicle_other), bumper to bumper with gaps; now and
+    # then one car pulls out of its space or into one (slowly, turned towards the lane)
     for side in ("parking_right", "parking_left"):
         band = layout.band(side)
         if band is None:
             continue
         yc = 0.5 * (band[0] + band[1])
+        forward = 1.0 if side == "parking_right" else -1.0     # parked facing the traffic flow
+        to_lane = 1.0 if side == "parking_right" else -1.0     # +y towards the road on the right
+        slots = []
         x = x_lo + rng.uniform(0, 4)
         fill = rng.uniform(0.25, 0.75)
         while x < x_hi:
             if rng.random() < fill:
                 cls = "Car" if rng.random() < 0.9 else ("truck" if rng.random() < 0.4 else "vehicle_other")
-                yaw = (0.0 if side == "parking_right" else np.pi) + rng.normal(0, 0.03)
-                i = add(cls, x + SIZE_PRIORS[cls][0][0] / 2, yc + rng.normal(0, 0.15), yaw, (0, 0, 0), side)
-                x += (objs[i].box0[3] if i is not None else 4.0) + rng.uniform(0.6, 2.0)
+                lwh = _size(rng, cls)
+                slots.append((cls, x + lwh[0] / 2, lwh))
+                x += lwh[0] + rng.uniform(0.6, 2.0)
             else:
                 x += rng.uniform(3.0, 9.0)
-    # moving traffic in the lanes
+        manoeuvre, skip = -1, set()
+        cars = [k for k, s in enumerate(slots) if s[0] == "Car" and 2.0 < s[1] < ANNOT_MAX_X]
+        if cars and rng.random() < P_PARKING_MANOEUVRE:
+            manoeuvre = int(rng.choice(cars))
+            # the space ahead of it stays free for the seconds of the scene
+            skip = {j for j, s in enumerate(slots)
+                    if j != manoeuvre and 0.0 < forward * (s[1] - slots[manoeuvre][1]) < 9.0}
+        for k, (cls, xc, lwh) in enumerate(slots):
+            if k in skip:
+                continue
+            yaw = (0.0 if forward > 0 else np.pi) + rng.normal(0, 0.03)
+            if k == manoeuvre:
+                # out of the space (nose towards the lane) or into it (tail still in the lane)
+                out = rng.random() < 0.5
+                turn = np.radians(rng.uniform(8.0, 25.0)) * to_lane * forward * (1.0 if out else -1.0)
+                yaw = (0.0 if forward > 0 else np.pi) + turn
+                y = yc + to_lane * (rng.uniform(0.2, 0.8) if out else rng.uniform(0.8, 1.6))
+                add(cls, xc, y, yaw, _heading_velocity(yaw, rng.uniform(0.5, 1.5)), side, lwh)
+                continue
+            add(cls, xc, yc + rng.normal(0, 0.15), yaw, (0, 0, 0), side, lwh)
+
+    # traffic in the lanes: flowing, or queued (at the junction's red light, else held up
+    # further on) with a few cars still rolling up to the tail and a few past the stop line
     for lane, yaw in (("ego_lane", 0.0), ("oncoming_lane", np.pi)):
         lo, hi = layout.band(lane)
-        n = rng.poisson(3.0 if lane == "oncoming_lane" else 2.0)
-        for _ in range(n):
-            cls = "Car" if rng.random() < 0.85 else ("truck" if rng.random() < 0.5 else "motor")
-            speed = rng.uniform(0.0, 2.0) if rng.random() < 0.15 else rng.uniform(4.0, 13.0)
-            x = rng.uniform(6.0, x_hi) if lane == "oncoming_lane" else rng.uniform(8.0, x_hi)
-            if lane == "ego_lane":
-                speed = max(speed, ego_speed * rng.uniform(0.9, 1.3)) if ego_speed > 0 else speed
-            add(cls, x, 0.5 * (lo + hi) + rng.normal(0, 0.25), yaw + rng.normal(0, 0.02),
-                _heading_velocity(yaw, speed), lane)
-    # cyclists: cycle lanes when present, else the lane edges
-    for side, yaw in (("right", 0.0), ("left", np.pi)):
+        yc = 0.5 * (lo + hi)
+        sgn = 1.0 if lane == "ego_lane" else -1.0               # driving direction along x
+        x_min = max(8.0, ego_travel + 8.0) if lane == "ego_lane" else 6.0
+
+        def car(x, speed, lane=lane, yaw=yaw, yc=yc):
+            return add(vehicle_cls(), x, yc + rng.normal(0, 0.25), yaw + rng.normal(0, 0.02),
+                       _heading_velocity(yaw, speed), lane)
+
+        if queued[lane]:
+            if junction:
+                head = stop_ego if lane == "ego_lane" else stop_onc
+            else:
+                head = rng.uniform(20.0, 45.0) + (ego_travel if lane == "ego_lane" else 0.0)
+            x, tail = head, head
+            for _ in range(1 + rng.poisson(2.0)):
+                lwh = _size(rng, "Car")
+                xc = x - sgn * lwh[0] / 2
+                if lane == "ego_lane" and xc < x_min:
+                    break
+                if add("Car", xc, yc + rng.normal(0, 0.2), yaw + rng.normal(0, 0.02),
+                       (0, 0, 0), lane, lwh) is not None:
+                    tail = xc - sgn * lwh[0] / 2
+                x = xc - sgn * (lwh[0] / 2 + rng.uniform(*JAM_GAP))
+            for _ in range(rng.poisson(0.8)):            # rolling up to the tail
+                speed = rng.uniform(max(1.5, ego_speed), 6.0) if lane == "ego_lane" else rng.uniform(1.5, 6.0)
+                x = tail - sgn * (speed * duration + 3.0 + rng.uniform(0.0, 15.0))
+                if lane == "ego_lane" and x < x_min:
+                    continue
+                car(x, speed)
+            if junction:                                 # cleared the junction before red
+                for _ in range(rng.poisson(0.5)):
+                    x = (stop_ego + layout.cross_width + 4.0 + rng.uniform(0, 20.0)) if lane == "ego_lane" \
+                        else rng.uniform(6.0, layout.cross_x - layout.cross_width / 2)
+                    car(x, rng.uniform(4.0, 11.0))
+        else:
+            for _ in range(rng.poisson(3.0 if lane == "oncoming_lane" else 2.0)):
+                speed = rng.uniform(1.0, 3.0) if rng.random() < P_SLOW_CAR else rng.uniform(4.0, 13.0)
+                if lane == "ego_lane" and ego_speed > 0:
+                    speed = max(speed, ego_speed * rng.uniform(0.9, 1.3))
+                car(rng.uniform(x_min, x_hi), speed)
+
+    # cyclists: cycle lanes when present, else the lane edges; at a red light those near the
+    # stop line stand; the odd one rides against the flow
+    for side, yaw0 in (("right", 0.0), ("left", np.pi)):
         band = layout.band(f"cycle_lane_{side}")
         if band is None:
             lo, hi = layout.band("ego_lane" if side == "right" else "oncoming_lane")
@@ -269,53 +399,88 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
             lane = f"cycle_lane_{side}"
             n = rng.poisson(8.0)
         for _ in range(n):
-            speed = 0.0 if rng.random() < 0.12 else rng.uniform(3.5, 7.5)
+            x = rng.uniform(3.0, x_hi)
+            wrong_way = rng.random() < P_CYCLIST_WRONG_WAY
+            yaw = yaw0 + (np.pi if wrong_way else 0.0)
+            at_red = main_red and not wrong_way and (
+                (side == "right" and stop_ego - 25.0 < x < stop_ego)
+                or (side == "left" and stop_onc < x < stop_onc + 25.0))
+            stopped = at_red or rng.random() < P_CYCLIST_STOPPED
+            speed = 0.0 if stopped else rng.uniform(3.5, 7.5)
             y = 0.5 * (band[0] + band[1]) + rng.normal(0, 0.2)
-            i = add("Cyclist", rng.uniform(3.0, x_hi), y, yaw + rng.normal(0, 0.05),
-                    _heading_velocity(yaw, speed), lane)
+            i = add("Cyclist", x, y, yaw + rng.normal(0, 0.05), _heading_velocity(yaw, speed), lane)
             if i is not None:
-                c = objs[i]
-                rb = c.box0.copy()
-                rb[3] = min(c.box0[3], _size(rng, "rider")[0])
-                rb[5] = c.box0[5] * 0.92
-                rb[2] = -LIDAR_HEIGHT + c.box0[5] - rb[5] / 2.0
-                objs.append(SceneObject("rider", c.colour, rb, c.velocity.copy(), lane,
-                                        parent=i, shape=False))
-    # pedestrians and sidewalk furniture
+                _rider_of(rng, objs, i, lane)
+
+    # pedestrians: walking or standing independently of their heading class, so a heading
+    # tells nothing about motion; at a junction some are at the crossing, walking over it on
+    # red for the main street and waiting at the kerb, facing the road, on green
+    names = [h for h, _ in PED_HEADING]
+    pw = np.array([w for _, w in PED_HEADING])
+
+    def pedestrian_pose(side, moving, heading):
+        """(x, y, yaw, speed, lane) of a pedestrian of the given motion and heading class."""
+        lo, hi = layout.band(side)
+        kerb, wall = (hi, lo) if side == "sidewalk_right" else (lo, hi)
+        facing_road = np.pi / 2 if side == "sidewalk_right" else -np.pi / 2
+        x = rng.uniform(2.0, x_hi)
+        inside = rng.uniform(min(lo, hi) + 0.4, max(lo, hi) - 0.4)
+        if heading == "along":
+            yaw = (0.0 if rng.random() < 0.5 else np.pi) + rng.normal(0, 0.12)
+            return x, inside, yaw, rng.uniform(0.7, 1.9), side
+        if heading == "any":
+            return x, inside, rng.uniform(-np.pi, np.pi), rng.uniform(0.5, 1.2), side
+        yaw = facing_road + rng.normal(0, 0.12)
+        if junction and moving == main_red and rng.random() < 0.6:
+            # at the crossing when its motion fits the signal (so that motion stays independent
+            # of heading): walking over it on red for the main street, waiting at the kerb on green
+            x = layout.cross_x + rng.uniform(-layout.cross_width / 2, layout.cross_width / 2)
+            if moving:
+                y = rng.uniform(layout.band("ego_lane")[0], layout.band("oncoming_lane")[1])
+                return x, y, yaw, rng.uniform(0.8, 1.8), "crossing"
+            return x, kerb + (wall - kerb) * rng.uniform(0.08, 0.4), yaw, 0.0, side
+        toward = rng.random() < 0.75
+        if not toward:
+            yaw += np.pi
+        if moving:      # start on the side it walks away from
+            f = rng.uniform(0.1, 0.35) if toward else rng.uniform(0.65, 0.9)
+            return x, wall + (kerb - wall) * f, yaw, rng.uniform(0.5, 1.2), side
+        # standing at the kerb facing the road, or at a shop front / door facing the houses
+        f = rng.uniform(0.08, 0.4) if toward else rng.uniform(0.6, 0.92)
+        return x, kerb + (wall - kerb) * f, yaw, 0.0, side
+
     for side in ("sidewalk_right", "sidewalk_left"):
         lo, hi = layout.band(side)
         for _ in range(rng.poisson(7.0)):
-            yaw0 = 0.0 if rng.random() < 0.5 else np.pi
-            speed = 0.0 if rng.random() < 0.35 else rng.uniform(0.7, 1.9)
-            yaw = yaw0 + rng.normal(0, 0.1) if speed > 0 else rng.uniform(-np.pi, np.pi)
-            add("Pedestrian", rng.uniform(2.0, x_hi), rng.uniform(lo + 0.4, hi - 0.4), yaw,
-                _heading_velocity(yaw, speed), side)
+            moving = rng.random() < P_PED_MOVING
+            heading = names[rng.choice(len(names), p=pw / pw.sum())]
+            for _try in range(4):       # a crowded spot: another place, same motion and heading
+                x, y, yaw, speed, lane = pedestrian_pose(side, moving, heading)
+                if add("Pedestrian", x, y, yaw, _heading_velocity(yaw, speed if moving else 0.0),
+                       lane) is not None:
+                    break
         for _ in range(rng.poisson(1.2)):
             cls = ("bicycle", "bicycle", "bicycle_rack", "moped_scooter", "human_depiction")[rng.integers(5)]
             yaw = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2]) + rng.normal(0, 0.05)
-            add(cls, rng.uniform(2.0, x_hi), rng.uniform(lo + 0.6, hi - 0.6), yaw, (0, 0, 0), side)
-    # intersection: crossing pedestrians and cars, stopped cyclists waiting
-    if layout.cross_x is not None:
+            add(cls, rng.uniform(2.0, x_hi), rng.uniform(min(lo, hi) + 0.6, max(lo, hi) - 0.6), yaw, (0, 0, 0), side)
+    # side street: its traffic crosses on red for the main street and waits on green
+    if junction:
         cx = layout.cross_x
-        for _ in range(rng.poisson(1.5)):
-            yaw = np.pi / 2 if rng.random() < 0.5 else -np.pi / 2
-            speed = rng.uniform(0.8, 1.8)
-            add("Pedestrian", cx + rng.uniform(-layout.cross_width / 2, layout.cross_width / 2),
-                rng.uniform(-3.0, 6.0), yaw + rng.normal(0, 0.1), _heading_velocity(yaw, speed),
-                "crossing")
+        near_edge = layout.bands[0][1]          # the road's side edges (beyond the sidewalks)
+        far_edge = layout.bands[-1][2]
         for _ in range(rng.poisson(0.8)):
-            yaw = np.pi / 2 if rng.random() < 0.5 else -np.pi / 2
-            speed = rng.uniform(3.0, 9.0)
+            towards_left = rng.random() < 0.5
+            yaw = np.pi / 2 if towards_left else -np.pi / 2
             cls = "Car" if rng.random() < 0.75 else "Cyclist"
-            i = add(cls, cx + rng.uniform(-2.5, 2.5), rng.uniform(-12.0, 14.0), yaw,
-                    _heading_velocity(yaw, speed), "cross_street")
+            if main_red:
+                y, speed = rng.uniform(-12.0, 14.0), rng.uniform(3.0, 9.0)
+            else:   # waiting before the main street, in its own lane of the side street
+                y = (near_edge - rng.uniform(3.0, 9.0)) if towards_left else (far_edge + rng.uniform(3.0, 9.0))
+                speed = 0.0
+            dx = 1.6 if towards_left else -1.6       # keep right
+            i = add(cls, cx + dx + rng.normal(0, 0.3), y, yaw, _heading_velocity(yaw, speed), "cross_street")
             if i is not None and cls == "Cyclist":
-                c = objs[i]
-                rb = c.box0.copy()
-                rb[3], rb[5] = 0.9, c.box0[5] * 0.92
-                rb[2] = -LIDAR_HEIGHT + c.box0[5] - rb[5] / 2.0
-                objs.append(SceneObject("rider", c.colour, rb, c.velocity.copy(), "cross_street",
-                                        parent=i, shape=False))
+                _rider_of(rng, objs, i, "cross_street")
     # poles / tree trunks along the kerbs
     poles = []
     for side in ("sidewalk_right", "sidewalk_left"):

@@ -44,7 +44,7 @@ from .scene import ANNOT_MAX_X, make_scene, snapshot
 SPLIT_FRACTIONS = (("train", 0.59), ("val", 0.15), ("test", 0.26))
 MIN_LIDAR_HITS = 10
 SENSOR_DIRS = ("lidar", "radar", "radar_3frames", "radar_5frames")
-VERSION = 1
+VERSION = 2           # of the generator; synth.json records it, readers refuse others
 UTM_ORIGIN = np.array([593000.0, 5762000.0, 0.0])
 
 
@@ -214,12 +214,37 @@ def spec_params(spec: SynthSpec) -> dict:
     return {"generator": "t2s.data.synth", "version": VERSION} | asdict(spec)
 
 
+def regenerate_command(meta: dict, out: str = "NEW_ROOT") -> str:
+    """The ``python -m t2s synth`` call that writes a root like ``meta`` with this generator."""
+    defaults = SynthSpec(frames=1)
+    args = [f"--frames {meta.get('frames', 500)}", f"--seed {meta.get('seed', 0)}"]
+    for key, opt in (("image_scale", "--image-scale"), ("frames_per_scene", "--frames-per-scene")):
+        if key in meta and meta[key] != getattr(defaults, key):
+            args.append(f"{opt} {meta[key]}")
+    return f"python -m t2s synth {out} " + " ".join(args)
+
+
+def version_problem(meta: dict) -> str | None:
+    """Why a root's ``synth.json`` (as a dict) cannot be read by this generator's readers, or
+    None when it is of this version (or not written by the generator at all)."""
+    if not isinstance(meta, dict) or meta.get("generator") != "t2s.data.synth":
+        return None
+    if meta.get("version") == VERSION:
+        return None
+    return (f"written by synthetic generator version {meta.get('version')!r}, this t2s reads "
+            f"version {VERSION} (scenes, radar and prompt tags changed); regenerate it into an "
+            f"empty folder: {regenerate_command(meta)}")
+
+
 def _prepare_root(root: Path, spec: SynthSpec) -> None:
     root.mkdir(parents=True, exist_ok=True)
     params = spec_params(spec)
     p = root / "synth.json"
     if p.exists():
         old = json.loads(p.read_text())
+        problem = version_problem(old)
+        if problem:
+            raise ValueError(f"{p}: {problem}")
         if old != params:
             diff = "; ".join(f"{k}: {old.get(k)!r} written, {params.get(k)!r} asked"
                              for k in params | old if old.get(k) != params.get(k))
