@@ -155,7 +155,7 @@ class ModelConfig:
             raise ValueError(f"model.fusion: {e}") from None
         choice("layout", LAYOUTS)
         choice("text_encoder", TEXT_ENCODERS)
-        from .text import check_text_options
+        from .text import check_text_options  # lazy: text.py imports torch
         check_text_options(self.text_encoder, self.text_options)  # names model.text_options
         choice("query_init", QUERY_INITS)
         choice("class_rule", CLASS_RULES)
