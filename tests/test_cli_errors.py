@@ -1,12 +1,16 @@
-"""One-line errors naming the file and the option: text encoders and their options, and
-Ctrl-C in any command; a bug keeps its traceback."""
+"""One-line errors naming the file and the option: text encoders and their options, ``t2s
+sweep`` arguments, and Ctrl-C in any command; a bug keeps its traceback."""
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import pytest
 import torch
+import yaml
 
+from nb_toy import write_toy_notebook
+from subproc import ENV, REPO
 from t2s.cli import main
 from t2s.config import ConfigError, load_config
 from t2s.errors import DataError
@@ -99,6 +103,47 @@ def test_train_text_encoder_errors_are_one_line(case, tmp_path, capsys, request)
     line = _one_error_line(capsys)
     for text in expect:
         assert text in line, line
+
+
+# -- t2s sweep arguments ------------------------------------------------------------------------
+@pytest.mark.parametrize("case", ["missing-grid", "bad-yaml", "unknown-key", "missing-notebook",
+                                  "undeclared", "wrong-type", "jobs"])
+def test_sweep_argument_errors_are_one_line(case, tmp_path, capsys):
+    nb = tmp_path / "toy.ipynb"
+    write_toy_notebook(nb)
+    grid = tmp_path / "grid.yaml"
+    docs = {"bad-yaml": "grid: {x: [1\n", "unknown-key": "gird: {x: [1]}\n",
+            "undeclared": "grid: {xx: [1]}\n", "wrong-type": "grid: {x: [one]}\n"}
+    grid.write_text(docs.get(case, yaml.safe_dump({"grid": {"x": [1]}})))
+    args = ["sweep", str(nb), "--grid", str(grid), "--out", str(tmp_path / "runs")]
+    expect = {
+        "missing-grid": f"{tmp_path}/none.yaml: grid file not found (--grid)",
+        "bad-yaml": f"{grid}: not valid YAML (line 2: ",
+        "unknown-key": f"{grid}: unknown key(s) ['gird'] (did you mean 'grid'?)",
+        "missing-notebook": f"{tmp_path}/tyo.ipynb: notebook not found (NOTEBOOK argument); "
+                            f"did you mean {nb}?",
+        "undeclared": f"{grid}: run single: ['xx'] not declared in {nb} (did you mean 'x'?)",
+        "wrong-type": f"{grid}: run single: parameter 'x' must be int, got 'one'",
+        "jobs": "--jobs must be >= 1, got 0",
+    }[case]
+    if case == "missing-grid":
+        args[3] = str(tmp_path / "none.yaml")
+    if case == "missing-notebook":
+        args[1] = str(tmp_path / "tyo.ipynb")
+    if case == "jobs":
+        args += ["--jobs", "0"]
+    assert main(args) == 2
+    assert expect in _one_error_line(capsys)
+
+
+def test_sweep_error_is_one_line_from_the_shell(tmp_path):
+    nb = tmp_path / "toy.ipynb"
+    write_toy_notebook(nb)
+    p = subprocess.run([sys.executable, "-m", "t2s", "sweep", str(nb), "--grid",
+                        str(tmp_path / "none.yaml"), "--out", str(tmp_path / "runs")],
+                       cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert p.stderr.strip() == f"error: {tmp_path}/none.yaml: grid file not found (--grid)"
 
 
 # -- the central handler in t2s.cli.main ---------------------------------------------------------

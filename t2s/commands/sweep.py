@@ -1,5 +1,13 @@
-"""``python -m t2s sweep NOTEBOOK --grid GRID.yaml --out RUNS [--jobs N]``."""
+"""``python -m t2s sweep NOTEBOOK --grid GRID.yaml --out RUNS [--jobs N]``.
+
+Ctrl-C (SIGINT) or SIGTERM marks the runs in progress interrupted and exits with one line
+naming the command that resumes the sweep (exit status 130 / 143). Bad grid files, notebooks
+and parameters are one-line errors (exit 2, printed by :func:`t2s.cli.main`).
+"""
 from __future__ import annotations
+
+import shlex
+import sys
 
 
 def add_arguments(p) -> None:
@@ -14,14 +22,35 @@ def add_arguments(p) -> None:
                    help="only rebuild results.csv / results.md from the run folders")
 
 
+def command_line(args) -> str:
+    """This sweep as a shell line (started again, it resumes)."""
+    words = ["python", "-m", "t2s", "sweep", args.notebook, "--grid", args.grid, "--out", args.out]
+    if args.jobs != 1:
+        words += ["--jobs", str(args.jobs)]
+    if args.timeout is not None:
+        words += ["--timeout", f"{args.timeout:g}"]
+    if args.kernel:
+        words += ["--kernel", args.kernel]
+    return shlex.join(words)
+
+
 def run(args) -> int:
     from t2s import sweep
 
+    if args.jobs < 1:
+        raise sweep.SweepError(f"--jobs must be >= 1, got {args.jobs}")
     if args.collect_only:
         res = sweep.collect(args.out)
     else:
-        res = sweep.run_sweep(args.notebook, args.grid, args.out, jobs=args.jobs,
-                              kernel_name=args.kernel, timeout=args.timeout)
+        try:
+            res = sweep.run_sweep(args.notebook, args.grid, args.out, jobs=args.jobs,
+                                  kernel_name=args.kernel, timeout=args.timeout)
+        except sweep.SweepInterrupted as e:
+            which = (f"run(s) {', '.join(e.runs)} marked interrupted" if e.runs
+                     else "no run was in progress")
+            print(f"interrupted by {e.signame}: {which}; resume with: {command_line(args)}",
+                  file=sys.stderr)
+            return 128 + e.signum
     failed = [r["run"] for r in res["rows"] if r["status"] != "ok"]
     if failed:
         print(f"[sweep] {len(failed)} run(s) not ok: {', '.join(failed)} "
