@@ -1,10 +1,14 @@
 # Sized for 2 CPU cores: the same code path as `paper`, scaled for optimisation steps per
-# minute (REFERENCE.md §9): ResNet-18 at a quarter of the width on a quarter-scale image,
+# minute (REFERENCE.md §9): the ImageNet-pretrained EfficientNet-Lite0 camera (batch norm
+# frozen) on a half-scale image, where a 1.75 m pedestrian at 30 m spans 5.5 cells of the
+# stride-8 level (1495.5 px focal x 1.75 / 30 x 0.5 / 8; 2.7 at quarter scale; synthetic roots
+# are written at 0.25 and never enlarged), model.camera_backbone=resnet for the from-scratch
+# ResNet-18 at a quarter of the width,
 # coarse BEV (0.32 m LiDAR / 0.4 m radar pillars), at most 20k LiDAR points, 30 queries, 3 layers, 64 dims, the small
 # trainable text encoder, and reference points from a text-conditioned BEV heatmap.
 base: paper
 data:
-  image_scale: 0.25
+  image_scale: 0.5
   repeat: 1
   num_workers: 0
   max_lidar_points: 20000   # random subsample of the in-range LiDAR points (train and eval)
@@ -16,6 +20,7 @@ model:
   ffn_dim: 128
   dropout: 0.0
   text_encoder: small
+  camera_backbone: efficientnet_lite0
   camera_depth: 18
   camera_base_channels: 16
   camera_levels: 3

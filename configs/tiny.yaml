@@ -8,6 +8,7 @@ model:
   num_layers: 2
   num_queries: 8
   ffn_dim: 32
+  camera_backbone: resnet   # from scratch, test-sized (lite's camera is EfficientNet-Lite0)
   camera_base_channels: 8
   camera_levels: 2
   lidar_pillar: [1.6, 1.6]

@@ -29,6 +29,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..io import state_dict_mismatch
+from .efficientnet import build_efficientnet_lite0
 
 __all__ = ["BasicBlock", "Bottleneck", "ResNet", "FPN", "CameraEncoder",
            "build_camera_encoder", "RESNET_SPECS", "load_state_dict_file"]
@@ -322,7 +323,14 @@ def build_camera_encoder(depth: int = 50, out_channels: int = 256, num_levels: i
             C3-C5 plus one extra stride-64 level.
         pretrained: local torchvision-layout checkpoint file (option ``camera_pretrained``).
         frozen_bn: freeze BN statistics and affine; ``None`` = True iff ``pretrained`` is given.
+        backbone: ``"resnet"`` (``depth``, ``base_channels``) or ``"efficientnet_lite0"``
+            (t2s.models.efficientnet: the same C2..C5 strides into the same FPN; ``pretrained``
+            None / ``""`` = the installed weights wheel's ImageNet checkpoint, ``"none"`` = no
+            weights; BN frozen iff weights are loaded).
     """
+    if backbone not in ("resnet", "efficientnet_lite0"):
+        raise ValueError(f"camera backbone {backbone!r} is not one of ['resnet', "
+                         f"'efficientnet_lite0'] (model.camera_backbone)")
     if in_stages is None:
         in_stages = (3, 4, 5)[-min(num_levels, 3):]
     in_stages = tuple(in_stages)
@@ -330,6 +338,13 @@ def build_camera_encoder(depth: int = 50, out_channels: int = 256, num_levels: i
         raise ValueError(f"in_stages must be increasing stages among 2..5, got {in_stages}")
     if num_levels < len(in_stages):
         raise ValueError(f"num_levels ({num_levels}) must be >= len(in_stages) ({len(in_stages)})")
+    if backbone == "efficientnet_lite0":
+        if frozen_stages != -1:
+            raise ValueError("frozen_stages applies to the ResNet camera backbone only")
+        trunk = build_efficientnet_lite0(pretrained, frozen_bn=frozen_bn, norm_eval=norm_eval)
+        return CameraEncoder(trunk, in_stages, out_channels, num_levels)
+    if pretrained is not None and str(pretrained).strip().lower() in ("", "none"):
+        pretrained = None
     if frozen_bn is None:
         frozen_bn = pretrained is not None
     backbone = ResNet(depth, base_channels=base_channels, norm_eval=norm_eval,

@@ -33,6 +33,7 @@ TOPK_MODES = ("exclude", "literal")
 LAYOUTS = ("per_layer", "once")
 QUERY_INITS = ("learned", "heatmap")
 CLASS_RULES = ("head", "prompt")
+CAMERA_BACKBONES = ("resnet", "efficientnet_lite0")
 
 
 @dataclass
@@ -62,7 +63,9 @@ class ModelConfig:
     camera_depth: int = 101             # ResNet depth (18/34/50/101)
     camera_levels: int = 4              # FPN levels sampled by the camera branch
     camera_base_channels: int = 64      # ResNet width (64 = standard, torchvision-compatible)
-    camera_pretrained: str = ""         # local torchvision-layout ResNet checkpoint ("" = none)
+    camera_pretrained: str = ""         # local checkpoint file; "" = none (resnet) / the installed
+    #   wheel's ImageNet weights (efficientnet_lite0); "none" = none
+    camera_backbone: str = "resnet"     # resnet (camera_depth, base_channels) | efficientnet_lite0
     point_range: tuple = PAPER_POINT_RANGE
     lidar_pillar: tuple = (0.16, 0.16)  # LiDAR pillar size (m): 320 x 320 BEV on the paper range
     lidar_bev_channels: tuple = (64, 128, 256)
@@ -162,6 +165,7 @@ class ModelConfig:
         if self.camera_depth not in (18, 34, 50, 101, 152):
             raise ValueError(f"model.camera_depth must be one of 18/34/50/101/152, "
                              f"got {self.camera_depth}")
+        choice("camera_backbone", CAMERA_BACKBONES)
         pr = tuple(float(v) for v in self.point_range)
         if len(pr) != 6 or not all(pr[i + 3] > pr[i] for i in range(3)):
             raise ValueError(f"model.point_range must be [x_min y_min z_min x_max y_max z_max] "
@@ -188,12 +192,20 @@ class ModelConfig:
 
 
 def model_preset(name: str, **overrides) -> ModelConfig:
-    """``"paper"``: the paper's settings; ``"lite"``: a CPU-sized model on the same code path."""
+    """``"paper"``: the paper's settings; ``"lite"``: a CPU-sized model on the same code path.
+
+    The lite camera is the ImageNet-pretrained EfficientNet-Lite0 (t2s.models.efficientnet;
+    ``camera_backbone="resnet"`` gives back the from-scratch ResNet-18 at width 16), meant for
+    ``data.image_scale`` 0.5 (configs/lite.yaml): a pedestrian 1.75 m tall at 30 m is
+    1495.5 px (VoD's focal length, P2) x 1.75 / 30 = 87 px at full resolution, 44 px at scale
+    0.5, 5.5 cells of the finest camera level (stride 8); at 0.25 it would be 2.7 cells.
+    """
     if name == "paper":
         cfg = ModelConfig()
     elif name == "lite":
         cfg = ModelConfig(dim=64, num_heads=4, num_layers=3, num_queries=30, ffn_dim=128,
-                          dropout=0.0, text_encoder="small", camera_depth=18,
+                          dropout=0.0, text_encoder="small", camera_backbone="efficientnet_lite0",
+                          camera_depth=18,
                           camera_base_channels=16, camera_levels=3, lidar_pillar=(0.32, 0.32),
                           lidar_bev_channels=(32, 64, 64), lidar_bev_blocks=(1, 2, 2),
                           lidar_levels=3, radar_pillar=(0.4, 0.4), radar_levels=1,

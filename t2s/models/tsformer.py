@@ -195,7 +195,8 @@ def build_encoders(cfg: ModelConfig) -> dict:
             enc[m] = build_camera_encoder(depth=cfg.camera_depth, out_channels=cfg.dim,
                                           num_levels=cfg.camera_levels,
                                           pretrained=cfg.camera_pretrained or None,
-                                          base_channels=cfg.camera_base_channels)
+                                          base_channels=cfg.camera_base_channels,
+                                          backbone=cfg.camera_backbone)
         elif m == "lidar":
             enc[m] = build_lidar_encoder(
                 point_range=cfg.point_range, pillar_size=cfg.lidar_pillar,
