@@ -83,7 +83,8 @@ class TrainConfig:
     eval_max_frames: int = 0            # 0 = whole val split in periodic evaluations
     eval_at_end: bool = True            # evaluate on data.val_split after the last step
     device: str = "auto"                # auto | cpu | cuda
-    loss: dict = field(default_factory=dict)   # keyword options of GroundingCriterion
+    loss: typing.Any = field(default_factory=lambda: _default_loss())  # a section:
+    #   t2s.models.config.LossConfig (w_cls, w_l1, w_iou, lambda_aux, w_class, cls_loss, ...)
     norm_eval: bool = False             # keep BatchNorm layers in eval mode while training
     heatmap_weight: float = 1.0         # weight of the heatmap query-init loss (query_init=heatmap)
 
@@ -108,6 +109,11 @@ def _model_config_class():
 
 def _default_model():
     return _model_config_class()()
+
+
+def _default_loss():
+    from .models.config import LossConfig  # owned by the model package
+    return LossConfig()
 
 
 @dataclass
@@ -147,6 +153,7 @@ class Config:
         """Check cross-field rules; model errors are re-raised as ConfigError."""
         try:
             self.model.validate()
+            self.train.loss.validate()
         except ValueError as e:
             raise ConfigError(f"{source}: {e}") from None
         if self.train.batch_size < 1 or self.eval.batch_size < 1:

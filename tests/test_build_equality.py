@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from t2s.config import load_config
+from t2s.models import build
 
 #: (preset, overrides) per variant; the SPMA options as fields of the model section
 VARIANTS = {
@@ -60,31 +61,6 @@ def make_batch(b=2, h=64, w=96, n_lidar=600, n_radar=50, seed=0):
             "targets": targets, "frame_ids": [f"{i:05d}" for i in range(b)]}
 
 
-def _build(cfg):
-    try:
-        from t2s.models import build
-    except ImportError:  # the code the numbers were recorded from
-        from t2s.models.losses import GroundingCriterion
-        from t2s.models.postprocess import PostProcessor
-        from t2s.models.tsformer import build_model
-        e = cfg.eval
-        pp = PostProcessor(score_threshold=e.score_threshold, nms=e.nms,
-                           nms_threshold=e.nms_threshold, max_boxes=e.max_boxes,
-                           point_range=tuple(cfg.model.point_range),
-                           class_rule=cfg.model.class_rule)
-        return build_model(cfg.model), GroundingCriterion(**cfg.train.loss), pp
-    return build(cfg)
-
-
-def _losses(criterion, out, targets, cfg):
-    try:
-        from t2s.models import build  # noqa: F401  (the criterion adds the heatmap term)
-    except ImportError:
-        from t2s.engine.train import compute_losses
-        return compute_losses(criterion, out, targets, heatmap_weight=cfg.train.heatmap_weight)
-    return criterion(out, targets)
-
-
 def _sum(t) -> float:
     return float(t.detach().double().sum())
 
@@ -95,7 +71,7 @@ def digest(name: str) -> dict:
     # a threshold under the initial scores (prior 0.01), so that detections come out
     cfg = load_config(preset, ["eval.score_threshold=0.005"] + overrides)
     torch.manual_seed(SEED)
-    model, criterion, postprocessor = _build(cfg)
+    model, criterion, postprocessor = build(cfg)
     model.eval()
     state = model.state_dict()
     layout = ";".join(f"{k}:{tuple(v.shape)}" for k, v in state.items())
@@ -103,7 +79,7 @@ def digest(name: str) -> dict:
     batch = make_batch()
     with torch.no_grad():
         out = model(batch)
-        losses = _losses(criterion, out, batch["targets"], cfg)
+        losses = criterion(out, batch["targets"])
     dets = postprocessor(out, batch["prompts"])
     return {
         "layout": hashlib.sha256(layout.encode()).hexdigest()[:16],

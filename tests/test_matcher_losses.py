@@ -1,4 +1,4 @@
-"""Hungarian matcher (Eq. 18-19) and grounding criterion (Eq. 20-22)."""
+"""Hungarian matcher (Eq. 23-24) and grounding criterion (Eq. 25-27)."""
 from __future__ import annotations
 
 import math
@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from t2s.models.box_coder import encode_boxes
 from t2s.models.iou3d import giou3d, iou3d
 from t2s.models.losses import GroundingCriterion, sigmoid_focal_loss
-from t2s.models.matcher import HungarianMatcher, matching_cost
+from t2s.models.matcher import HungarianMatcher
 
 torch.set_num_threads(1)
 
@@ -26,6 +26,13 @@ def _targets(g, k, with_labels=True):
     if with_labels:
         t["labels"] = torch.randint(0, 3, (k,), generator=g)
     return t
+
+
+def matching_cost(logits, codes, boxes, **kw):
+    """Eq. 24 for one sample, (Nq,), (Nq, 8), (M, 7) -> (Nq, M), from the matcher's cost."""
+    cost, counts = HungarianMatcher(**kw).cost_layers(logits[None, None], codes[None, None],
+                                                      [{"boxes": boxes}])
+    return cost[0, 0, :, :counts[0]]
 
 
 def _preds(g, B, nq, targets=None, noise=0.3):
@@ -81,7 +88,7 @@ def test_matcher_finds_the_obvious_assignment_and_is_optimal():
     assert sum(cost[q, j].item() for q, j in zip(qi, ti)) == pytest.approx(best, abs=1e-5)
 
 
-def test_matching_cost_is_eq19():
+def test_matching_cost_is_eq24():
     g = torch.Generator().manual_seed(2)
     t = _targets(g, 2)
     logits, codes = _preds(g, 1, 4)
@@ -97,6 +104,25 @@ def test_matching_cost_is_eq19():
     assert cf.shape == (4, 2) and not torch.allclose(cf, c)
     with pytest.raises(ValueError, match="cls_cost"):
         matching_cost(logits[0], codes[0], t["boxes"], cls_cost="bogus")
+
+
+def test_matching_cost_batched_equals_one_sample_at_a_time():
+    """Every layer and sample of the batched Eq. 24 (targets padded to the largest M) is the
+    cost of that layer and sample computed alone, padding columns aside."""
+    g = torch.Generator().manual_seed(9)
+    targets = [_targets(g, 3), _targets(g, 0), _targets(g, 5), _targets(g, 1)]
+    ld, b, nq = 3, len(targets), 7
+    logits = torch.randn(ld, b, nq, generator=g)
+    codes = torch.randn(ld, b, nq, 8, generator=g) * 5
+    for kw in ({}, {"cls_cost": "focal", "w_iou": 2.0}):
+        m = HungarianMatcher(**kw)
+        cost, counts = m.cost_layers(logits, codes, targets)
+        assert cost.shape == (ld, b, nq, 5) and counts == [3, 0, 5, 1]
+        for l in range(ld):
+            for i, t in enumerate(targets):
+                alone, _ = m.cost_layers(logits[l:l + 1, i:i + 1], codes[l:l + 1, i:i + 1], [t])
+                torch.testing.assert_close(cost[l, i, :, :counts[i]], alone[0, 0, :, :counts[i]],
+                                           rtol=1e-6, atol=1e-6)
 
 
 def test_empty_targets_all_negative_and_finite():

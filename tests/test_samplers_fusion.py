@@ -10,19 +10,25 @@ import torch
 
 from t2s.models.decoder import CrossStage
 from t2s.models.deform_attn import ms_deform_attn
-from t2s.models.fusion import FUSIONS, build_fusion, check_fusion_spec
-from t2s.models.samplers import (SAMPLERS, SamplerContext, build_sampler, check_sampler_spec,
-                                 project_to_image)
+from t2s.models.config import ModelConfig
+from t2s.models.fusion import FUSIONS, build_fusion, check_fusion
+from t2s.models.samplers import SAMPLERS, SamplerContext, build_sampler, project_to_image
 
 MODS = ("camera", "lidar", "radar")
 SUBSETS = [s for r in (1, 2, 3) for s in itertools.combinations(MODS, r)]
 PC_RANGE = torch.tensor([0.0, -25.6, -3.0, 51.2, 25.6, 2.0])
 SAMPLER_SPECS = ["lrps", "lrps:no_modulation", "lrps:shared_projection",
                  "lrps:fixed_temperature", "lrps:modulation_after_softmax", "mafs", "detr3d"]
-FUSION_SPECS = ["spma", "spma:gate=uniform", "spma:gate=per_query", "spma:text_ca=off",
-                "spma:topk=1", "spma:topk=off", "spma:topk_mode=literal", "spma:ca_residual=off",
-                "sum", "concat_mlp", "cross_attention", "gmu", "se"]
+#: (fusion name, its options: SPMA's are the model fields gate, topk, topk_mode, text_ca, ...)
+FUSION_SPECS = [("spma", {}), ("spma", {"gate": "uniform"}), ("spma", {"gate": "per_query"}),
+                ("spma", {"text_ca": False}), ("spma", {"topk": 1}), ("spma", {"topk": 0}),
+                ("spma", {"topk_mode": "literal"}), ("spma", {"text_ca_residual": False}),
+                ("sum", {}), ("concat_mlp", {}), ("cross_attention", {}), ("gmu", {}), ("se", {})]
 LEVELS = {"camera": 2, "lidar": 2, "radar": 1}
+
+
+def fusion(name, mods=MODS, **options):
+    return build_fusion(name, mods, 16, 4, 32, 0.0, **options)
 
 
 def camera_matrix(h, w, batch):
@@ -51,20 +57,45 @@ def make_text(dim=16, b=2, lt=5, seed=1):
 def test_registries_and_spec_errors():
     assert SAMPLERS.names() == ["detr3d", "lrps", "mafs"]
     assert FUSIONS.names() == ["concat_mlp", "cross_attention", "gmu", "se", "spma", "sum"]
-    assert check_sampler_spec("lrps:shared_projection,fixed_temperature")[1] == \
-        {"shared_projection": True, "fixed_temperature": True}
+    assert SAMPLERS.parse("lrps:shared_projection,fixed_temperature") == \
+        ("lrps", {"shared_projection": True, "fixed_temperature": True})
     with pytest.raises(ValueError, match="unknown sampler 'lrpz'"):
-        check_sampler_spec("lrpz")
+        SAMPLERS.parse("lrpz")
     with pytest.raises(ValueError, match="unknown option"):
-        check_sampler_spec("lrps:no_modulaton")
+        SAMPLERS.parse("lrps:no_modulaton")
+    with pytest.raises(ValueError, match="are not flags"):
+        SAMPLERS.parse("lrps:no_modulation=off")
     with pytest.raises(ValueError, match="gate must be one of"):
-        check_fusion_spec("spma:gate=perquery")
+        fusion("spma", gate="perquery")
     with pytest.raises(ValueError, match="topk must be"):
-        check_fusion_spec("spma:topk=two")
-    with pytest.raises(ValueError, match="unknown option"):
-        check_fusion_spec("sum:gate=uniform")
-    assert check_fusion_spec("spma", topk=2)[1]["topk"] == 2
-    assert check_fusion_spec("spma:topk=off", topk=2)[1]["topk"] == 0
+        fusion("spma", topk="two")
+    with pytest.raises(TypeError):
+        fusion("sum", gate="uniform")
+    assert check_fusion("spma") == "spma" and fusion("spma").topk == 2
+
+
+def test_fusion_options_have_one_home_and_one_name():
+    """SPMA is built with the model fields of its options' names; the earlier spelling inside
+    the fusion string is a one-line error giving the fields to write instead."""
+    assert FUSIONS.entry("spma").options == ("gate", "topk", "topk_mode", "text_ca",
+                                              "text_ca_residual")
+    fields = {f for f in ModelConfig.__dataclass_fields__}
+    assert set(FUSIONS.entry("spma").options) <= fields
+    assert set(SAMPLERS.entry("lrps").options) <= fields
+    cfg = ModelConfig(gate="uniform", topk=0, text_ca_residual=False)
+    f = fusion("spma", **FUSIONS.options_of("spma", cfg))
+    assert (f.gate, f.topk, f.text_ca_residual) == ("uniform", 0, False)
+    for spec, new in [("spma:gate=uniform,topk=off", "model.fusion=spma model.gate=uniform "
+                                                     "model.topk=0"),
+                      ("spma:ca_residual=off", "model.fusion=spma model.text_ca_residual=false"),
+                      ("spma:text_ca", "model.fusion=spma model.text_ca=true")]:
+        with pytest.raises(ValueError) as e:
+            check_fusion(spec)
+        assert str(e.value).endswith("write " + new) and "\n" not in str(e.value)
+        with pytest.raises(ValueError, match="model.fusion: fusion .* write " + new):
+            ModelConfig(fusion=spec).validate()
+    with pytest.raises(ValueError, match="'gate' is not an option of sum"):
+        check_fusion("sum:gate=uniform")
 
 
 # -- LRPS: Eq. 1-7 by hand ------------------------------------------------------------------
@@ -196,7 +227,7 @@ def spma_outs(mods=MODS, b=2, nq=4, dim=16, seed=2):
 def test_spma_uniform_gate_is_the_mean():
     outs, text = spma_outs(), make_text()
     for ca in ("off", "on"):
-        f = build_fusion(f"spma:gate=uniform,text_ca={ca}", MODS, 16, 4, 32, 0.0).eval()
+        f = fusion("spma", gate="uniform", text_ca=ca == "on").eval()
         out, info = f(outs, text, torch.randn(2, 4, 16))
         mean = torch.stack(list(outs.values())).mean(0)
         if ca == "on":
@@ -209,7 +240,7 @@ def test_spma_uniform_gate_is_the_mean():
 
 def test_spma_gate_by_hand_eq8_to_12():
     outs, text = spma_outs(), make_text()
-    f = build_fusion("spma:topk=off,text_ca=off", MODS, 16, 4, 32, 0.0).eval()
+    f = fusion("spma", topk=0, text_ca=False).eval()
     out, info = f(outs, text, torch.randn(2, 4, 16))
     valid = (~text.pad_mask).float()
     mean = (text.tokens * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)   # Eq. 8 (valid)
@@ -223,8 +254,8 @@ def test_spma_gate_by_hand_eq8_to_12():
 
 @pytest.mark.parametrize("k", [1, 2])
 def test_topk_keeps_exactly_k(k):
-    f_ex = build_fusion(f"spma:topk={k}", MODS, 16, 4, 32, 0.0)
-    f_lit = build_fusion(f"spma:topk={k},topk_mode=literal", MODS, 16, 4, 32, 0.0)
+    f_ex = fusion("spma", topk=k)
+    f_lit = fusion("spma", topk=k, topk_mode="literal")
     z = torch.randn(50, 3, generator=torch.Generator().manual_seed(5))
     present = torch.ones(3, dtype=torch.bool)
     keep = torch.zeros_like(z, dtype=torch.bool).scatter_(1, z.topk(k, 1).indices, True)
@@ -247,19 +278,19 @@ def test_topk_keeps_exactly_k(k):
 def test_fusions_renormalise_when_a_modality_is_dropped():
     outs, text, q = spma_outs(), make_text(), torch.randn(2, 4, 16)
     part = {m: outs[m] for m in ("lidar", "radar")}
-    f = build_fusion("sum", MODS, 16, 4, 32, 0.0)
+    f = fusion("sum")
     torch.testing.assert_close(f(part, text, q)[0], 1.5 * (outs["lidar"] + outs["radar"]))
     torch.testing.assert_close(f(outs, text, q)[0], sum(outs.values()))
-    for spec in ("spma", "spma:topk=off", "spma:gate=per_query", "spma:topk_mode=literal",
-                 "cross_attention", "gmu"):
-        f = build_fusion(spec, MODS, 16, 4, 32, 0.0).eval()
+    for spec in [("spma", {}), ("spma", {"topk": 0}), ("spma", {"gate": "per_query"}),
+                 ("spma", {"topk_mode": "literal"}), ("cross_attention", {}), ("gmu", {})]:
+        f = fusion(spec[0], **spec[1]).eval()
         out, info = f(part, text, q)
         assert torch.isfinite(out).all()
         assert (info["gates"][:, 0] == 0).all(), spec
         torch.testing.assert_close(info["gates"].sum(1), torch.ones(2), msg=spec)
     # every fusion runs on the subset, and the dropped modality's absence changes the output
     for spec in FUSION_SPECS:
-        f = build_fusion(spec, MODS, 16, 4, 32, 0.0).eval()
+        f = fusion(spec[0], **spec[1]).eval()
         a = f(part, text, q)[0]
         assert a.shape == (2, 4, 16) and torch.isfinite(a).all()
         full, info = f(outs, text, q)
@@ -278,7 +309,7 @@ def test_shapes_every_sampler_fusion_subset():
         for s_spec in SAMPLER_SPECS:
             sampler = build_sampler(s_spec, mods, 16, 4, 2, LEVELS)
             for f_spec in FUSION_SPECS:
-                stage = CrossStage(16, 0.0, sampler, build_fusion(f_spec, mods, 16, 4, 32, 0.0))
+                stage = CrossStage(16, 0.0, sampler, fusion(f_spec[0], mods, **f_spec[1]))
                 ctx.cache.clear()
                 q, info, finfo = stage(torch.randn(2, 5, 16), torch.zeros(2, 5, 16),
                                        torch.rand(2, 5, 3), ctx, text)
@@ -297,14 +328,15 @@ def test_gradients_reach_sampler_and_fusion_parameters():
     tau_m get no gradient until the first update moves A_m: inherent to Eq. 5 with the usual
     zero init of the weight head.)"""
     mods, text = MODS, make_text()
-    for s_spec, f_spec in [("lrps", "spma:topk=off"), ("lrps:shared_projection", "gmu"),
-                           ("mafs", "spma:gate=per_query,topk=off"), ("detr3d", "concat_mlp"),
-                           ("lrps:modulation_after_softmax", "cross_attention"),
-                           ("lrps", "se")]:
+    for s_spec, f_spec in [("lrps", ("spma", {"topk": 0})), ("lrps:shared_projection", ("gmu", {})),
+                           ("mafs", ("spma", {"gate": "per_query", "topk": 0})),
+                           ("detr3d", ("concat_mlp", {})),
+                           ("lrps:modulation_after_softmax", ("cross_attention", {})),
+                           ("lrps", ("se", {}))]:
         torch.manual_seed(1)
         ctx = make_ctx(mods)
         stage = CrossStage(16, 0.0, build_sampler(s_spec, mods, 16, 4, 2, LEVELS),
-                           build_fusion(f_spec, mods, 16, 4, 32, 0.0))
+                           fusion(f_spec[0], mods, **f_spec[1]))
         with torch.no_grad():
             for p in stage.parameters():
                 p.add_(0.1 * torch.randn_like(p))

@@ -60,7 +60,7 @@ def check_output(out, cfg, b=2):
 
 # -- config ------------------------------------------------------------------------------------
 def test_config_round_trip_and_clear_errors():
-    cfg = tiny_cfg(sampler="lrps:fixed_temperature", fusion="spma:gate=per_query")
+    cfg = tiny_cfg(sampler="lrps:fixed_temperature", fusion="spma", gate="per_query")
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.modalities == ("camera", "lidar", "radar") and cfg.radar_scans == 5
     for kw, msg in [({"sampler": "lprs"}, "model.sampler: unknown sampler 'lprs'"),
@@ -150,10 +150,11 @@ def test_gradients_reach_every_learnable_parameter(query_init):
 
 
 # -- modality dropout at inference ---------------------------------------------------------
-@pytest.mark.parametrize("fusion", ["spma:topk=off", "sum", "cross_attention"])
+@pytest.mark.parametrize("fusion", [{"fusion": "spma", "topk": 0}, {"fusion": "sum"},
+                                    {"fusion": "cross_attention"}])
 def test_modality_dropout_at_inference(fusion):
     torch.manual_seed(0)
-    model = build_model(tiny_cfg(fusion=fusion)).eval()
+    model = build_model(tiny_cfg(**fusion)).eval()
     batch = make_batch()
     with torch.no_grad():
         full = model(batch)
@@ -179,12 +180,12 @@ def test_modality_dropout_at_inference(fusion):
 def test_text_free_output_ignores_the_prompt_while_the_others_do_not():
     a = make_batch(prompts=("the red car on the left", "a cyclist"))
     b = dict(a, prompts=["a parked truck far away", "the pedestrian crossing"])
-    for text_encoder, sampler, fusion in [("none", "lrps", "spma"), ("small", "lrps", "spma"),
-                                          ("small", "mafs", "spma"), ("small", "lrps", "sum"),
-                                          ("small", "lrps:no_modulation", "spma:text_ca=off")]:
+    for text_encoder, sampler, fusion in [("none", "lrps", {}), ("small", "lrps", {}),
+                                          ("small", "mafs", {}), ("small", "lrps", {"fusion": "sum"}),
+                                          ("small", "lrps:no_modulation", {"text_ca": False})]:
         torch.manual_seed(0)
         model = build_model(tiny_cfg(text_encoder=text_encoder, sampler=sampler,
-                                     fusion=fusion)).eval()
+                                     **fusion)).eval()
         with torch.no_grad():
             oa, ob = model(a), model(b)
         same = all(torch.equal(oa[k], ob[k]) for k in ("logits", "boxes", "class_logits"))

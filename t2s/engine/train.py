@@ -180,10 +180,8 @@ def build_scheduler(optimizer, tcfg, total_steps: int):
 
 # -- model / loss construction ------------------------------------------------------------------------
 def build_model_and_criterion(cfg: Config):
-    from ..models.losses import GroundingCriterion
-    from ..models.tsformer import build_model
-    model = build_model(cfg.model)
-    criterion = GroundingCriterion(**cfg.train.loss)
+    from ..models import build
+    model, criterion, _ = build(cfg)
     return model, criterion
 
 

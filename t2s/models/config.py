@@ -1,15 +1,20 @@
-"""``ModelConfig``: every knob of TSFormer and its ablations, as plain typed fields.
+"""``ModelConfig``: every knob of TSFormer and its ablations, as plain typed fields;
+``LossConfig``: the options of its criterion (``train.loss`` of a run's config).
 
-Ablations are strings and flags here, never copies of the model:
+Ablations are strings and flags here, never copies of the model.  Each swappable part is
+chosen by name from its registry (t2s.models.registry) and reads its options from the fields
+of the same names, so every option has one home and one name:
 
 * ``sampler``: ``lrps`` | ``lrps:no_modulation`` | ``lrps:shared_projection`` |
   ``lrps:fixed_temperature`` | ``lrps:modulation_after_softmax`` (flags combine with ``,``) |
-  ``mafs`` | ``detr3d``  (t2s.models.samplers)
+  ``mafs`` | ``detr3d``  (t2s.models.samplers); LRPS reads ``text_hidden``.
 * ``fusion``: ``spma`` | ``sum`` | ``concat_mlp`` | ``cross_attention`` | ``gmu`` | ``se``
-  (t2s.models.fusion); SPMA is configured by ``gate`` (sample | uniform | per_query), ``topk``
-  (0 = off, else K), ``topk_mode`` (exclude | literal), ``text_ca``, ``text_ca_residual``;
-  options written in the fusion string (``spma:gate=uniform,topk=off``) override those fields.
-* ``text_encoder``: ``minilm`` | ``clip`` | ``small`` | ``none`` (``none`` is the text-free row).
+  (t2s.models.fusion), a name only; SPMA reads ``gate`` (sample | uniform | per_query),
+  ``topk`` (0 = off, else K), ``topk_mode`` (exclude | literal), ``text_ca`` and
+  ``text_ca_residual``.
+* ``text_encoder``: ``minilm`` | ``clip`` | ``small`` | ``none`` (``none`` is the text-free
+  row), options in ``text_options`` (t2s.models.text).
+* ``camera_backbone``: ``resnet`` | ``efficientnet_lite0`` (t2s.models.encoders).
 * ``layout``: ``per_layer`` | ``once`` (t2s.models.decoder).
 * ``query_init``: ``learned`` (paper: learned queries + the global text embedding) |
   ``heatmap`` (reference points at the top-k peaks of a text-conditioned BEV heatmap).
@@ -25,15 +30,17 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from ..sensors import parse_sensors
+from .encoders import CAMERA_BACKBONES
+from .fusion import GATES, TOPK_MODES, check_fusion
+from .samplers import SAMPLERS
+from .text import TEXT_ENCODERS, check_text_options
 
 PAPER_POINT_RANGE = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
-TEXT_ENCODERS = ("minilm", "clip", "small", "none")
-GATES = ("sample", "uniform", "per_query")
-TOPK_MODES = ("exclude", "literal")
 LAYOUTS = ("per_layer", "once")
 QUERY_INITS = ("learned", "heatmap")
 CLASS_RULES = ("head", "prompt")
-CAMERA_BACKBONES = ("resnet", "efficientnet_lite0")
+CLS_LOSSES = ("bce", "focal")
+GIOU_ENCLOSING = ("min_rect", "aligned")
 
 
 @dataclass
@@ -54,7 +61,7 @@ class ModelConfig:
     topk: int = 2                       # SPMA Top-K (paper best: 2); 0 = off
     topk_mode: str = "exclude"          # exclude (masked logits -inf) | literal (z * m)
     text_ca: bool = True                # SPMA text cross-attention (Eq. 13-15)
-    text_ca_residual: bool = True       # F_c = F_s + MHA(...) (False: the letter of Eq. 15)
+    text_ca_residual: bool = True       # SPMA F_c = F_s + MHA(...) (False: the letter of Eq. 15)
     text_hidden: int = 128              # hidden width of LRPS's phi_m
     layout: str = "per_layer"           # per_layer | once
     text_encoder: str = "clip"          # minilm | clip | small | none
@@ -116,16 +123,9 @@ class ModelConfig:
         return {"camera": self.camera_levels, "lidar": self.lidar_levels,
                 "radar": self.radar_levels}
 
-    def fusion_defaults(self) -> dict:
-        return {"gate": self.gate, "topk": self.topk, "topk_mode": self.topk_mode,
-                "text_ca": self.text_ca, "ca_residual": self.text_ca_residual}
-
     # -- validation ----------------------------------------------------------------------------
     def validate(self) -> "ModelConfig":
         """Raise ValueError naming the field and the valid choices; returns self."""
-        from .fusion import check_fusion_spec
-        from .samplers import check_sampler_spec
-
         def choice(name, options):
             v = getattr(self, name)
             if v not in options:
@@ -145,7 +145,7 @@ class ModelConfig:
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"model.dropout must be in [0, 1), got {self.dropout}")
         try:
-            check_sampler_spec(self.sampler)
+            SAMPLERS.parse(self.sampler)
         except ValueError as e:
             raise ValueError(f"model.sampler: {e}") from None
         choice("gate", GATES)
@@ -153,19 +153,18 @@ class ModelConfig:
         if self.topk < 0:
             raise ValueError(f"model.topk must be 0 (off) or a positive K, got {self.topk}")
         try:
-            check_fusion_spec(self.fusion, **self.fusion_defaults())
+            check_fusion(self.fusion)
         except ValueError as e:
             raise ValueError(f"model.fusion: {e}") from None
         choice("layout", LAYOUTS)
-        choice("text_encoder", TEXT_ENCODERS)
-        from .text import check_text_options  # lazy: text.py imports torch
+        choice("text_encoder", list(TEXT_ENCODERS))
         check_text_options(self.text_encoder, self.text_options)  # names model.text_options
         choice("query_init", QUERY_INITS)
         choice("class_rule", CLASS_RULES)
         if self.camera_depth not in (18, 34, 50, 101, 152):
             raise ValueError(f"model.camera_depth must be one of 18/34/50/101/152, "
                              f"got {self.camera_depth}")
-        choice("camera_backbone", CAMERA_BACKBONES)
+        choice("camera_backbone", list(CAMERA_BACKBONES))
         pr = tuple(float(v) for v in self.point_range)
         if len(pr) != 6 or not all(pr[i + 3] > pr[i] for i in range(3)):
             raise ValueError(f"model.point_range must be [x_min y_min z_min x_max y_max z_max] "
@@ -188,6 +187,33 @@ class ModelConfig:
                     self.heatmap_size[0] * self.heatmap_size[1] < self.num_queries:
                 raise ValueError(f"model.heatmap_size {self.heatmap_size} must hold at least "
                                  f"num_queries ({self.num_queries}) cells")
+        return self
+
+
+@dataclass
+class LossConfig:
+    """Options of the grounding criterion (:class:`t2s.models.losses.GroundingCriterion`,
+    Eq. 24-27), the ``train.loss`` section of a run's config; defaults = the paper's."""
+
+    w_cls: float = 1.0                  # referring-score term (and its matching cost)
+    w_l1: float = 0.25                  # L1 on the box code
+    w_iou: float = 1.0                  # 1 - GIoU3D
+    lambda_aux: float = 1.0             # weight of the intermediate layers (Eq. 26-27)
+    w_class: float = 1.0                # auxiliary class head on matched queries; 0 = off
+    cls_loss: str = "bce"               # bce (the paper's cross-entropy) | focal
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    giou_enclosing: str = "min_rect"    # min_rect (smallest enclosing BEV rectangle) | aligned
+
+    def validate(self) -> "LossConfig":
+        """Raise ValueError naming ``train.loss.<field>``; returns self."""
+        for name in ("w_cls", "w_l1", "w_iou", "lambda_aux", "w_class", "focal_gamma"):
+            if float(getattr(self, name)) < 0:
+                raise ValueError(f"train.loss.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name, options in (("cls_loss", CLS_LOSSES), ("giou_enclosing", GIOU_ENCLOSING)):
+            if getattr(self, name) not in options:
+                raise ValueError(f"train.loss.{name} = {getattr(self, name)!r} is not one of "
+                                 f"{list(options)}")
         return self
 
 

@@ -14,19 +14,25 @@ renormalises over the present ones -- softmax gates over the present modalities 
 sums/concatenations scale the present features by M / |present| (the inverted-dropout rule),
 so a full set gives exactly the trained computation.
 
-Variant strings (``ModelConfig.fusion``; options override the config fields gate / topk /
-topk_mode / text_ca): ``spma``, ``spma:gate=uniform|sample|per_query,topk=1|2|off,
-topk_mode=exclude|literal,text_ca=on|off,ca_residual=on|off``; ``sum``; ``concat_mlp``;
-``cross_attention``; ``gmu``; ``se``.
+Registered in ``FUSIONS`` (t2s.models.registry) and chosen by name (``model.fusion``):
+``spma``, ``sum``, ``concat_mlp``, ``cross_attention``, ``gmu``, ``se``.  SPMA's options are
+fields of the model config, passed to :class:`SPMA` under the same names: ``gate``
+(sample | uniform | per_query), ``topk`` (0 = off), ``topk_mode`` (exclude | literal),
+``text_ca`` and ``text_ca_residual``.  The fusion string holds only the name; the spelling
+``spma:gate=uniform`` of earlier versions is an error naming the fields to set instead.
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-from .registry import Registry, as_bool, parse_spec
+from .registry import Registry
+from .text import masked_mean
 
 FUSIONS = Registry("fusion")
+GATES = ("sample", "uniform", "per_query")
+TOPK_MODES = ("exclude", "literal")
+SPMA_OPTIONS = ("gate", "topk", "topk_mode", "text_ca", "text_ca_residual")
 
 
 def _present(outs: dict, modalities: tuple) -> list[str]:
@@ -46,14 +52,6 @@ def _stack_full(outs: dict, modalities: tuple, like: torch.Tensor) -> torch.Tens
 
 def _present_mask(outs: dict, modalities: tuple, device) -> torch.Tensor:
     return torch.tensor([m in outs for m in modalities], device=device)   # (M,) bool
-
-
-def masked_token_mean(tokens: torch.Tensor, pad_mask: torch.Tensor | None) -> torch.Tensor:
-    """Mean over the valid (non-padding) tokens: (B, Lt, C), (B, Lt) -> (B, C); 0 if none."""
-    if pad_mask is None:
-        return tokens.mean(1)
-    valid = (~pad_mask).to(tokens).unsqueeze(-1)                          # (B, Lt, 1)
-    return (tokens * valid).sum(1) / valid.sum(1).clamp(min=1.0)
 
 
 def safe_key_padding(pad_mask: torch.Tensor | None) -> torch.Tensor | None:
@@ -78,8 +76,6 @@ class FFN(nn.Module):
 
 
 class _Fusion(nn.Module):
-    OPTIONS: dict = {}
-
     def __init__(self, modalities, dim, heads, ffn, dropout):
         super().__init__()
         self.modalities = tuple(modalities)
@@ -87,7 +83,7 @@ class _Fusion(nn.Module):
             raise ValueError("a fusion needs at least one configured modality")
 
 
-@FUSIONS.register("spma")
+@FUSIONS.register("spma", options=SPMA_OPTIONS)
 class SPMA(_Fusion):
     """Sparse-Preserving Modality Arbiter (Eq. 8-17).
 
@@ -107,23 +103,28 @@ class SPMA(_Fusion):
       exp(0) / sum -- more than a kept modality with a negative logit.  That form neither
       sparsifies nor lets the gate learn about masked modalities (their gradient is 0); we keep
       it as an option for the ablation, and default to the form that does what the text says.
-    * ``ca_residual=True`` (default): F_c = F_s + MHA(F_s, T, T), the usual attention
+    * ``text_ca_residual=True`` (default): F_c = F_s + MHA(F_s, T, T), the usual attention
       sub-layer.  Read letter by letter, Eq. 15 has no residual, and the sampled sensor
       features would then reach the output only through the attention weights over the
-      prompt's tokens (F_c is a mix of text values); ``ca_residual=off`` gives that letter.
+      prompt's tokens (F_c is a mix of text values); ``text_ca_residual=False`` gives that
+      letter.
     * ``gate="per_query"``: z = eta_g(t_g + W q) per query (B, Nq, M); ``"uniform"``:
       alpha = 1 / |present|; ``"sample"`` is Eq. 9-11.
     * Absent modalities (dropped at inference) are always excluded (-inf) before Top-K; K is
       capped at the number present.
     """
-    OPTIONS = {"gate": ("sample", "uniform", "per_query"), "topk": None,
-               "topk_mode": ("exclude", "literal"), "text_ca": "bool", "ca_residual": "bool"}
 
-    def __init__(self, modalities, dim, heads, ffn, dropout, gate="sample", topk=2,
-                 topk_mode="exclude", text_ca=True, ca_residual=True):
+    def __init__(self, modalities, dim, heads, ffn, dropout, gate: str = "sample", topk: int = 2,
+                 topk_mode: str = "exclude", text_ca: bool = True, text_ca_residual: bool = True):
         super().__init__(modalities, dim, heads, ffn, dropout)
+        if gate not in GATES:
+            raise ValueError(f"SPMA: gate must be one of {list(GATES)}, got {gate!r}")
+        if topk_mode not in TOPK_MODES:
+            raise ValueError(f"SPMA: topk_mode must be one of {list(TOPK_MODES)}, got {topk_mode!r}")
+        if isinstance(topk, bool) or not isinstance(topk, int) or topk < 0:
+            raise ValueError(f"SPMA: topk must be 0 (off) or a positive K, got {topk!r}")
         self.gate, self.topk, self.topk_mode = gate, topk, topk_mode
-        self.text_ca, self.ca_residual = text_ca, ca_residual
+        self.text_ca, self.text_ca_residual = bool(text_ca), bool(text_ca_residual)
         if gate != "uniform":
             self.phi_g = nn.Linear(dim, dim)                                  # Eq. 8
             self.eta_g = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True),
@@ -139,7 +140,7 @@ class SPMA(_Fusion):
 
     def gate_logits(self, text, query) -> torch.Tensor:
         """z of Eq. 8-9: (B, M), or (B, Nq, M) for the per-query gate."""
-        t_g = self.phi_g(masked_token_mean(text.tokens, text.pad_mask))      # (B, C)    Eq. 8
+        t_g = self.phi_g(masked_mean(text.tokens, text.pad_mask))            # (B, C)    Eq. 8
         if self.gate == "per_query":
             return self.eta_g(t_g[:, None, :] + self.query_proj(query))       # (B, Nq, M)
         return self.eta_g(t_g)                                               # (B, M)    Eq. 9
@@ -173,7 +174,7 @@ class SPMA(_Fusion):
             ca, _ = self.cross_attn(f_s, text.tokens, text.tokens,
                                     key_padding_mask=safe_key_padding(text.pad_mask),
                                     need_weights=False)                      # Eq. 13-15
-            f_c = f_s + self.drop(ca) if self.ca_residual else ca
+            f_c = f_s + self.drop(ca) if self.text_ca_residual else ca
         else:
             f_c = f_s
         y = self.norm_y(f_c)                                                 # Eq. 16
@@ -277,48 +278,36 @@ class SEFusion(_Fusion):
         return out, {"gates": (g[:, 0] * mask[:, 0]).mean(-1)}
 
 
-def check_fusion_spec(spec: str, **defaults) -> tuple[str, dict]:
-    """Validate a fusion variant string; options in the string override ``defaults``.
-
-    Returns (name, keyword arguments for the class)."""
-    name, opts = parse_spec(spec)
-    cls = FUSIONS.get(name)
-    allowed = cls.OPTIONS
-    bad = [k for k in opts if k not in allowed]
-    if bad:
-        raise ValueError(f"fusion {spec!r}: unknown option(s) {bad}; {name} accepts "
-                         f"{sorted(allowed) or 'none'}")
-    if name != "spma":
-        return name, {}
-    kw = {k: defaults[k] for k in allowed if k in defaults}
-    kw.update(opts)
-    out = {}
-    out["gate"] = str(kw.get("gate", "sample"))
-    if out["gate"] not in allowed["gate"]:
-        raise ValueError(f"fusion {spec!r}: gate must be one of {allowed['gate']}, "
-                         f"got {out['gate']!r}")
-    out["topk_mode"] = str(kw.get("topk_mode", "exclude"))
-    if out["topk_mode"] not in allowed["topk_mode"]:
-        raise ValueError(f"fusion {spec!r}: topk_mode must be one of {allowed['topk_mode']}, "
-                         f"got {out['topk_mode']!r}")
-    topk = kw.get("topk", 2)
-    if topk in (None, False, 0, "0", "off", "none"):
-        out["topk"] = 0
-    else:
-        try:
-            out["topk"] = int(topk)
-        except (TypeError, ValueError):
-            raise ValueError(f"fusion {spec!r}: topk must be a positive integer or off, "
-                             f"got {topk!r}") from None
-        if out["topk"] < 1:
-            raise ValueError(f"fusion {spec!r}: topk must be >= 1 or off, got {topk!r}")
-    out["text_ca"] = as_bool(kw.get("text_ca", True), f"fusion {spec!r} text_ca")
-    out["ca_residual"] = as_bool(kw.get("ca_residual", True), f"fusion {spec!r} ca_residual")
-    return name, out
+#: the options once written in the fusion string -> the model field that holds each now
+_MOVED = {"gate": "gate", "topk": "topk", "topk_mode": "topk_mode", "text_ca": "text_ca",
+          "ca_residual": "text_ca_residual", "text_ca_residual": "text_ca_residual"}
 
 
-def build_fusion(spec: str, modalities, dim: int, heads: int, ffn: int, dropout: float,
-                 **defaults) -> nn.Module:
-    """``build_fusion("spma:topk=1", ("camera", "lidar"), 256, 8, 1024, 0.1, gate="sample")``."""
-    name, kw = check_fusion_spec(spec, **defaults)
-    return FUSIONS.get(name)(modalities, dim, heads, ffn, dropout, **kw)
+def check_fusion(spec: str) -> str:
+    """The fusion name of ``model.fusion``; options written in the string (``spma:topk=off``,
+    the spelling of earlier versions) raise a ValueError naming the fields to set instead."""
+    name, _, rest = str(spec).partition(":")
+    name = FUSIONS.entry(name.strip().lower()).name
+    if not rest.strip():
+        return name
+    fields = []
+    for part in filter(None, (p.strip() for p in rest.split(","))):
+        key, eq, value = (s.strip() for s in part.partition("="))
+        if key not in _MOVED or name != "spma":
+            raise ValueError(f"fusion {spec!r}: {key!r} is not an option of {name} (fusion "
+                             f"options are model fields: {', '.join(SPMA_OPTIONS)} for spma)")
+        value = value if eq else "true"
+        if key == "topk" and value.lower() in ("off", "none", "false"):
+            value = "0"
+        elif value.lower() in ("on", "off", "yes", "no"):
+            value = "true" if value.lower() in ("on", "yes") else "false"
+        fields.append(f"model.{_MOVED[key]}={value}")
+    raise ValueError(f"fusion {spec!r}: SPMA options are model fields, not part of the fusion "
+                     f"string; write model.fusion={name} {' '.join(fields)}")
+
+
+def build_fusion(name: str, modalities, dim: int, heads: int, ffn: int, dropout: float,
+                 **options) -> nn.Module:
+    """``build_fusion("spma", ("camera", "lidar"), 256, 8, 1024, 0.1, topk=1)``; ``options``
+    are the fusion's own (``FUSIONS.options_of(name, model_cfg)`` reads them from the config)."""
+    return FUSIONS.get(check_fusion(name))(modalities, dim, heads, ffn, dropout, **options)

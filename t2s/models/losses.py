@@ -1,12 +1,19 @@
-"""Grounding loss of TSFormer (paper Eq. 20-22).
+"""Grounding loss of TSFormer (paper Eq. 25-27).
 
 For each decoder layer ``l`` the queries are matched to the referred boxes by the Hungarian
-matcher (Eq. 18-19, a *separate* matching per layer), then (Eq. 20)::
+matcher (Eq. 23-24, a *separate* matching per layer), then (Eq. 25)::
 
     L_ground = sum_j [ L_ce(a_sigma(j), 1) + w_l1 ||s_sigma(j) - s_j||_1 + w_iou (1 - GIoU3D) ]
              + sum_{i unmatched} L_ce(a_i, 0)
-    L_aux    = sum_{l=1}^{L-1} L_ground^(l)                                   (Eq. 21)
-    L_total  = L_ground^(L) + lambda_aux * L_aux                              (Eq. 22)
+    L_aux    = sum_{l=1}^{L-1} L_ground^(l)                                   (Eq. 26)
+    L_total  = L_ground^(L) + lambda_aux * L_aux                              (Eq. 27)
+
+One method per term, each returning its value per layer ``(Ld,)``: :meth:`loss_cls` (the
+referring score), :meth:`loss_boxes` (L1 and GIoU of the matched boxes), :meth:`loss_class`
+(the auxiliary class head); :meth:`loss_heatmap` adds the heatmap query-init term the model
+reports (``extras["heatmap_loss"]``, ``query_init="heatmap"``), weighted by ``heatmap_weight``,
+to ``total`` (it is no part of Eq. 25-27).  :func:`build_criterion` makes the criterion from
+the ``train.loss`` section (:class:`t2s.models.config.LossConfig`).
 
 Choices where the paper is silent (all constructor options):
 
@@ -29,9 +36,12 @@ B dicts with ``"boxes" (M, 7)`` LiDAR boxes and ``"labels" (M,)`` int64 class in
 Returned dict: ``total``, ``ground`` (last layer), ``aux`` (unweighted sum over the
 intermediate layers), the last layer's parts ``cls``, ``l1``, ``giou``, ``class`` (weighted),
 the parts of intermediate layer ``k`` (0-based) as ``cls_aux{k}``, ``l1_aux{k}``,
-``giou_aux{k}``, ``class_aux{k}``, and ``num_targets``.
+``giou_aux{k}``, ``class_aux{k}``, ``heatmap`` (weighted, when the model reports one) and
+``num_targets``.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -40,7 +50,7 @@ from .box_coder import decode_boxes, encode_boxes
 from .iou3d import giou3d
 from .matcher import HungarianMatcher
 
-__all__ = ["GroundingCriterion", "sigmoid_focal_loss"]
+__all__ = ["GroundingCriterion", "build_criterion", "sigmoid_focal_loss"]
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 0.25,
@@ -55,13 +65,33 @@ def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float 
     return loss
 
 
+@dataclass
+class Matched:
+    """The matched (query, target) pairs of every layer, ``K`` in all: layer ``li``, sample
+    ``bi`` and query ``qi`` (K,) of each; ``targets`` the (sample, target indices) of each
+    layer and sample, in the same order."""
+    li: torch.Tensor
+    bi: torch.Tensor
+    qi: torch.Tensor
+    targets: list
+
+    @property
+    def count(self) -> int:
+        return int(self.li.numel())
+
+    def gather(self, per_sample) -> torch.Tensor:
+        """The matched rows of a per-sample list (boxes (M_b, 7) or labels (M_b,)) -> (K, ...)."""
+        return torch.cat([per_sample[b][t] for b, t in self.targets])
+
+
 class GroundingCriterion(torch.nn.Module):
-    """Eq. 20-22 with per-layer Hungarian matching; see the module docstring."""
+    """Eq. 25-27 with per-layer Hungarian matching; see the module docstring."""
 
     def __init__(self, w_cls: float = 1.0, w_l1: float = 0.25, w_iou: float = 1.0,
                  lambda_aux: float = 1.0, w_class: float = 1.0, cls_loss: str = "bce",
                  focal_alpha: float = 0.25, focal_gamma: float = 2.0,
-                 matcher: HungarianMatcher | None = None, giou_enclosing: str = "min_rect"):
+                 matcher: HungarianMatcher | None = None, giou_enclosing: str = "min_rect",
+                 heatmap_weight: float = 1.0):
         super().__init__()
         if cls_loss not in ("bce", "focal"):
             raise ValueError(f"GroundingCriterion: cls_loss must be 'bce' or 'focal', "
@@ -69,103 +99,142 @@ class GroundingCriterion(torch.nn.Module):
         self.w_cls, self.w_l1, self.w_iou = w_cls, w_l1, w_iou
         self.lambda_aux, self.w_class = lambda_aux, w_class
         self.cls_loss, self.focal_alpha, self.focal_gamma = cls_loss, focal_alpha, focal_gamma
-        self.giou_enclosing = giou_enclosing
-        # the matching cost uses the same weights as the loss (Eq. 19 vs Eq. 20)
+        self.giou_enclosing, self.heatmap_weight = giou_enclosing, heatmap_weight
+        # the matching cost uses the same weights as the loss (Eq. 24 vs Eq. 25)
         self.matcher = matcher or HungarianMatcher(
             w_cls=w_cls, w_l1=w_l1, w_iou=w_iou,
             cls_cost="focal" if cls_loss == "focal" else "score",
             focal_alpha=focal_alpha, focal_gamma=focal_gamma)
 
     def forward(self, outputs: dict, targets, num_targets: float | None = None) -> dict:
+        logits, codes, class_logits = self._layers(outputs)       # (Ld, B, Nq), (Ld, B, Nq, 8)
+        if len(targets) != logits.shape[1]:
+            raise ValueError(f"GroundingCriterion: {len(targets)} targets for a batch of "
+                             f"{logits.shape[1]}")
+        tboxes = [torch.as_tensor(t["boxes"], device=logits.device).reshape(-1, 7).to(codes.dtype)
+                  for t in targets]
+        if num_targets is None:
+            num_targets = sum(int(b.shape[0]) for b in tboxes)
+        num_targets = max(float(num_targets), 1.0)
+        m = self.match(logits, codes, targets)
+        parts = {"cls": self.loss_cls(logits, m, num_targets),
+                 **self.loss_boxes(codes, m, tboxes, num_targets)}
+        if class_logits is not None and self.w_class > 0:
+            parts["class"] = self.loss_class(class_logits, m, targets, tboxes)
+        out = self._over_layers(parts)
+        heatmap = self.loss_heatmap(outputs)
+        if heatmap is not None:
+            out["heatmap"] = heatmap
+            out["total"] = out["total"] + heatmap
+        out["num_targets"] = torch.tensor(num_targets)
+        return out
+
+    # -- the steps -------------------------------------------------------------------------
+    @staticmethod
+    def _layers(outputs: dict):
+        """logits (Ld, B, Nq), box codes (Ld, B, Nq, 8), class logits or None; one layer
+        given as (B, Nq) is taken as Ld = 1."""
         logits, codes = outputs["logits"], outputs["boxes"]
         class_logits = outputs.get("class_logits")
-        if logits.dim() == 2:  # a single layer given as (B, Nq)
+        if logits.dim() == 2:
             logits, codes = logits[None], codes[None]
             class_logits = None if class_logits is None else class_logits[None]
         if logits.dim() != 3 or codes.shape[:3] != logits.shape or codes.shape[-1] != 8:
             raise ValueError(f"GroundingCriterion: expected logits (Ld, B, Nq) and boxes "
                              f"(Ld, B, Nq, 8), got {tuple(logits.shape)} and "
                              f"{tuple(codes.shape)}")
-        Ld, B, Nq = logits.shape
-        if len(targets) != B:
-            raise ValueError(f"GroundingCriterion: {len(targets)} targets for a batch of {B}")
-        device = logits.device
-        tboxes = [torch.as_tensor(t["boxes"], device=device).reshape(-1, 7).to(codes.dtype)
-                  for t in targets]
-        if num_targets is None:
-            num_targets = sum(int(b.shape[0]) for b in tboxes)
-        num_targets = max(float(num_targets), 1.0)
+        return logits, codes, class_logits
 
-        # separate Hungarian matching per layer (Eq. 18-19, 21), one batched cost
+    def match(self, logits, codes, targets) -> Matched:
+        """Separate Hungarian matching per layer (Eq. 23-24, 26), one batched cost."""
         indices = self.matcher.match_layers(logits.detach(), codes.detach(), targets)
-        li, bi, qi = [], [], []
+        li, bi, qi, ti = [], [], [], []
         for l, row in enumerate(indices):
             for b, (q, t) in enumerate(row):
                 li.append(torch.full_like(q, l)), bi.append(torch.full_like(q, b))
                 qi.append(q)
-        li, bi, qi = (torch.cat(x).to(device) for x in (li, bi, qi))
-        tgt_boxes = torch.cat([tboxes[b][t.to(device)] for row in indices
-                               for b, (_, t) in enumerate(row)]) if li.numel() \
-            else codes.new_zeros(0, 7)                                          # (K, 7)
+                ti.append((b, t.to(logits.device)))
+        li, bi, qi = (torch.cat(x).to(logits.device) for x in (li, bi, qi))
+        return Matched(li, bi, qi, ti)
 
-        def per_layer(values):  # (K,) -> (Ld,) sums over each layer's matched pairs
-            return torch.zeros(Ld, device=device, dtype=values.dtype).index_add(0, li, values)
+    def _per_layer(self, m: Matched, values: torch.Tensor, layers: int) -> torch.Tensor:
+        """(K,) values of the matched pairs -> (Ld,) sums over each layer's pairs."""
+        return torch.zeros(layers, device=values.device, dtype=values.dtype).index_add(
+            0, m.li, values)
 
-        parts = {}
-        # referring score: matched -> 1, unmatched -> 0 (Eq. 20 first and last sums)
+    def loss_cls(self, logits, m: Matched, num_targets: float) -> torch.Tensor:
+        """Referring score per layer (Ld,): matched -> 1, unmatched -> 0 (Eq. 25's first and
+        last sums), BCE or sigmoid focal loss, summed and divided by the referred boxes."""
         target = torch.zeros_like(logits)                                      # (Ld, B, Nq)
-        target[li, bi, qi] = 1.0
+        target[m.li, m.bi, m.qi] = 1.0
         if self.cls_loss == "bce":
             ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
         else:
             ce = sigmoid_focal_loss(logits, target, self.focal_alpha, self.focal_gamma)
-        parts["cls"] = self.w_cls * ce.sum((1, 2)) / num_targets                # (Ld,)
+        return self.w_cls * ce.sum((1, 2)) / num_targets
 
-        # box terms on matched queries only
-        if li.numel():
-            matched = codes[li, bi, qi]                                        # (K, 8)
-            l1 = (matched - encode_boxes(tgt_boxes)).abs().sum(-1)             # (K,)
-            giou = giou3d(decode_boxes(matched), tgt_boxes, aligned=True,
-                          enclosing=self.giou_enclosing)                       # (K,)
-            parts["l1"] = self.w_l1 * per_layer(l1) / num_targets
-            parts["giou"] = self.w_iou * per_layer(1.0 - giou) / num_targets
-        else:  # no referred box in the batch: zero, still connected to the graph
+    def loss_boxes(self, codes, m: Matched, tboxes, num_targets: float) -> dict:
+        """``{"l1", "giou"}`` per layer (Ld,): L1 on the box code and 1 - GIoU3D of the
+        matched queries; zero (still in the graph) when no box is referred."""
+        layers = codes.shape[0]
+        if not m.count:
             zero = codes.sum() * 0.0
-            parts["l1"] = zero.expand(Ld)
-            parts["giou"] = zero.expand(Ld)
+            return {"l1": zero.expand(layers), "giou": zero.expand(layers)}
+        tgt = m.gather(tboxes)                                                 # (K, 7)
+        matched = codes[m.li, m.bi, m.qi]                                      # (K, 8)
+        l1 = (matched - encode_boxes(tgt)).abs().sum(-1)                       # (K,)
+        giou = giou3d(decode_boxes(matched), tgt, aligned=True,
+                      enclosing=self.giou_enclosing)                           # (K,)
+        return {"l1": self.w_l1 * self._per_layer(m, l1, layers) / num_targets,
+                "giou": self.w_iou * self._per_layer(m, 1.0 - giou, layers) / num_targets}
 
-        # auxiliary class head: cross-entropy of the matched queries, mean per layer
-        if class_logits is not None and self.w_class > 0:
-            if any("labels" not in t for t in targets):
-                raise ValueError("GroundingCriterion: class_logits given but a target has no "
-                                 "'labels' (set w_class=0 to train without the class head)")
-            labels = [torch.as_tensor(t["labels"], device=device).reshape(-1).long()
-                      for t in targets]
-            ncls = class_logits.shape[-1]
-            for b, lab in enumerate(labels):
-                if lab.numel() != tboxes[b].shape[0]:
-                    raise ValueError(f"GroundingCriterion: sample {b} has {lab.numel()} labels "
-                                     f"for {tboxes[b].shape[0]} boxes")
-                if lab.numel() and (lab.min() < 0 or lab.max() >= ncls):
-                    raise ValueError(f"GroundingCriterion: target label out of range for "
-                                     f"{ncls} classes in sample {b}: {lab.tolist()}")
-            if li.numel():
-                lab = torch.cat([labels[b][t.to(device)] for row in indices
-                                 for b, (_, t) in enumerate(row)])
-                ce_c = F.cross_entropy(class_logits[li, bi, qi], lab, reduction="none")
-                n = torch.zeros(Ld, device=device).index_add(0, li, torch.ones_like(ce_c))
-                parts["class"] = self.w_class * per_layer(ce_c) / n.clamp_min(1)
-            else:
-                parts["class"] = (class_logits.sum() * 0.0).expand(Ld)
+    def loss_class(self, class_logits, m: Matched, targets, tboxes) -> torch.Tensor:
+        """Auxiliary class head per layer (Ld,): cross-entropy of the matched queries, the
+        mean over each layer's matched pairs."""
+        if any("labels" not in t for t in targets):
+            raise ValueError("GroundingCriterion: class_logits given but a target has no "
+                             "'labels' (set w_class=0 to train without the class head)")
+        device, ncls, layers = class_logits.device, class_logits.shape[-1], class_logits.shape[0]
+        labels = [torch.as_tensor(t["labels"], device=device).reshape(-1).long() for t in targets]
+        for b, lab in enumerate(labels):
+            if lab.numel() != tboxes[b].shape[0]:
+                raise ValueError(f"GroundingCriterion: sample {b} has {lab.numel()} labels "
+                                 f"for {tboxes[b].shape[0]} boxes")
+            if lab.numel() and (lab.min() < 0 or lab.max() >= ncls):
+                raise ValueError(f"GroundingCriterion: target label out of range for "
+                                 f"{ncls} classes in sample {b}: {lab.tolist()}")
+        if not m.count:
+            return (class_logits.sum() * 0.0).expand(layers)
+        ce = F.cross_entropy(class_logits[m.li, m.bi, m.qi], m.gather(labels), reduction="none")
+        n = torch.zeros(layers, device=device).index_add(0, m.li, torch.ones_like(ce))
+        return self.w_class * self._per_layer(m, ce, layers) / n.clamp_min(1)
 
-        # Eq. 20 per layer, Eq. 21-22 over layers
+    def loss_heatmap(self, outputs: dict) -> torch.Tensor | None:
+        """``heatmap_weight`` x the heatmap query-init loss the model reports, or None."""
+        extras = outputs.get("extras") or {}
+        if "heatmap_loss" not in extras or self.heatmap_weight <= 0:
+            return None
+        return self.heatmap_weight * extras["heatmap_loss"]
+
+    def _over_layers(self, parts: dict) -> dict:
+        """Eq. 25 per layer, Eq. 26-27 over layers; every part of the last layer and, as
+        ``<part>_aux<k>``, of intermediate layer k."""
         ground = sum(parts.values())                                           # (Ld,)
         out = {}
         for k, v in parts.items():
             out[k] = v[-1]
-            out.update({f"{k}_aux{l}": v[l] for l in range(Ld - 1)})
+            out.update({f"{k}_aux{l}": v[l] for l in range(v.shape[0] - 1)})
         out["ground"] = ground[-1]
         out["aux"] = ground[:-1].sum()
         out["total"] = out["ground"] + self.lambda_aux * out["aux"]
-        out["num_targets"] = torch.tensor(num_targets)
         return out
+
+
+def build_criterion(loss, heatmap_weight: float = 1.0) -> GroundingCriterion:
+    """The criterion of a ``train.loss`` section (:class:`t2s.models.config.LossConfig`) and
+    ``train.heatmap_weight``."""
+    return GroundingCriterion(w_cls=loss.w_cls, w_l1=loss.w_l1, w_iou=loss.w_iou,
+                              lambda_aux=loss.lambda_aux, w_class=loss.w_class,
+                              cls_loss=loss.cls_loss, focal_alpha=loss.focal_alpha,
+                              focal_gamma=loss.focal_gamma, giou_enclosing=loss.giou_enclosing,
+                              heatmap_weight=heatmap_weight)

@@ -1,7 +1,8 @@
-"""Hungarian matching of queries to referred boxes (paper Eq. 18-19).
+"""Hungarian matching of queries to referred boxes (paper Eq. 23-24).
 
 For one sample with ``Nq`` predictions and ``M`` referred ground-truth boxes the cost of
-assigning query ``i`` to target ``j`` is (Eq. 19)::
+assigning query ``i`` to target ``j`` is (Eq. 24, :meth:`HungarianMatcher.cost_layers`, the
+one place it is written)::
 
     C[i, j] = w_cls * c_cls(i) + w_l1 * || code_i - enc(g_j) ||_1 + w_iou * (1 - GIoU3D(b_i, g_j))
 
@@ -31,7 +32,7 @@ from scipy.optimize import linear_sum_assignment
 from .box_coder import decode_boxes, encode_boxes
 from .iou3d import giou3d
 
-__all__ = ["HungarianMatcher", "focal_cost", "matching_cost"]
+__all__ = ["HungarianMatcher", "focal_cost"]
 
 # query-target pairs per chunk of the batched GIoU cost (bounds memory)
 _CHUNK_PAIRS = 1 << 16
@@ -43,26 +44,6 @@ def focal_cost(logits: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0) ->
     neg = (1 - alpha) * p.pow(gamma) * -torch.nn.functional.logsigmoid(-logits)
     pos = alpha * (1 - p).pow(gamma) * -torch.nn.functional.logsigmoid(logits)
     return pos - neg
-
-
-def matching_cost(logits: torch.Tensor, codes: torch.Tensor, tgt_boxes: torch.Tensor, *,
-                  w_cls: float = 1.0, w_l1: float = 0.25, w_iou: float = 1.0,
-                  cls_cost: str = "score", focal_alpha: float = 0.25,
-                  focal_gamma: float = 2.0) -> torch.Tensor:
-    """Eq. 19 cost matrix for one sample.
-
-    logits (Nq,), codes (Nq, 8) predicted box code, tgt_boxes (M, 7) LiDAR boxes -> (Nq, M).
-    """
-    if cls_cost == "score":
-        c_cls = -logits.sigmoid()                                   # (Nq,)
-    elif cls_cost == "focal":
-        c_cls = focal_cost(logits, focal_alpha, focal_gamma)        # (Nq,)
-    else:
-        raise ValueError(f"matcher: cls_cost must be 'score' or 'focal', got {cls_cost!r}")
-    tgt_codes = encode_boxes(tgt_boxes.to(codes.dtype))            # (M, 8)
-    c_l1 = torch.cdist(codes, tgt_codes, p=1)                      # (Nq, M)
-    c_iou = 1.0 - giou3d(decode_boxes(codes), tgt_boxes.to(codes.dtype))  # (Nq, M)
-    return w_cls * c_cls[:, None] + w_l1 * c_l1 + w_iou * c_iou
 
 
 def _padded_targets(targets, device, dtype):
@@ -80,7 +61,7 @@ def _padded_targets(targets, device, dtype):
 
 @dataclass
 class HungarianMatcher:
-    """One-to-one assignment of queries to targets per sample (Eq. 18).
+    """One-to-one assignment of queries to targets per sample (Eq. 23).
 
     ``__call__(logits (B, Nq), codes (B, Nq, 8), targets)`` with ``targets`` a list of B dicts
     holding ``"boxes" (M_b, 7)`` returns a list of B pairs ``(query_idx, target_idx)`` of int64
@@ -107,8 +88,9 @@ class HungarianMatcher:
 
     @torch.no_grad()
     def cost_layers(self, logits: torch.Tensor, codes: torch.Tensor, targets):
-        """Eq. 19 for all layers and samples: (Ld, B, Nq), (Ld, B, Nq, 8) -> (Ld, B, Nq, Mmax)
-        and the target counts (columns past ``M_b`` are padding)."""
+        """Eq. 24 for all layers and samples: (Ld, B, Nq), (Ld, B, Nq, 8) -> (Ld, B, Nq, Mmax)
+        and the target counts (columns past ``M_b`` are padding; sample ``b``'s block is the
+        same computed alone)."""
         logits, codes = logits.float(), codes.float()
         tgt, counts = _padded_targets(targets, codes.device, codes.dtype)   # (B, Mmax, 7)
         if self.cls_cost == "score":

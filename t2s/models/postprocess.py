@@ -30,7 +30,12 @@ Class of a kept box (VoD AP is per class, the referring head has none), ``class_
 
 Output: a list of B dicts ``{"boxes": (K, 7) float32 LiDAR boxes, "scores": (K,) float32,
 "labels": (K,) numpy str array of class names}`` sorted by decreasing score (torch tensors on
-the CPU for boxes/scores).
+the CPU for boxes/scores).  :meth:`PostProcessor.top1` gives each sample's one answer for the
+grounding accuracy: the highest-scoring query of the layer, before any threshold, labelled by
+the same class rule.
+
+:func:`build_postprocessor` makes the one post-processor of a run from its config (the
+``eval`` section: thresholds, NMS, box count; the ``model`` section: point range, class rule).
 """
 from __future__ import annotations
 
@@ -44,8 +49,8 @@ from ..data.kitti import EVAL_CLASSES, VOD_CLASSES
 from .box_coder import decode_boxes
 from .iou3d import bev_iou
 
-__all__ = ["PostProcessor", "postprocess", "class_from_prompt", "nms_keep",
-           "PAPER_RANGE"]
+__all__ = ["PostProcessor", "build_postprocessor", "postprocess", "class_from_prompt",
+           "nms_keep", "PAPER_RANGE"]
 
 PAPER_RANGE = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
 
@@ -217,16 +222,42 @@ class PostProcessor:
                             "labels": np.asarray(names, dtype=str)})
         return results
 
+    @torch.no_grad()
+    def top1(self, outputs: dict, prompts=None) -> list:
+        """Per sample the highest-scoring query of the layer, before the score threshold:
+        ``{"box": (7,) float64 LiDAR box, "score": float, "label": class name}``."""
+        logits, codes = outputs["logits"][self.layer], outputs["boxes"][self.layer]  # (B, Nq)
+        cls_logits = outputs.get("class_logits")
+        cls_logits = None if cls_logits is None else cls_logits[self.layer]
+        top = logits.argmax(-1)                                                        # (B,)
+        boxes = decode_boxes(codes[torch.arange(len(top)), top].float()).cpu().numpy()
+        scores = logits.gather(1, top[:, None])[:, 0].sigmoid().cpu().numpy()
+        return [{"box": boxes[b].astype(np.float64), "score": float(scores[b]),
+                 "label": self._labels(top[b:b + 1], None if cls_logits is None else cls_logits[b],
+                                       None if prompts is None else prompts[b])[0]}
+                for b in range(len(top))]
+
     def _labels(self, keep, cls_logits, prompt) -> list:
         k = keep.numel()
         if self.class_rule == "prompt":
             name = class_from_prompt(prompt)
             if name is not None:
                 return [name] * k
-            if cls_logits is None:
-                return [self.default_class] * k
+        if cls_logits is None:
+            return [self.default_class] * k
         names = self._names(cls_logits.shape[-1])
         return [names[i] for i in cls_logits[keep].argmax(-1).tolist()]
+
+
+def build_postprocessor(cfg) -> PostProcessor:
+    """The post-processor of a run's config (t2s.config.Config): ``eval.score_threshold``,
+    ``eval.nms``, ``eval.nms_threshold``, ``eval.max_boxes``, ``model.point_range``,
+    ``model.class_rule``."""
+    e = cfg.eval
+    return PostProcessor(score_threshold=e.score_threshold, nms=e.nms,
+                         nms_threshold=e.nms_threshold, max_boxes=e.max_boxes,
+                         point_range=tuple(cfg.model.point_range),
+                         class_rule=cfg.model.class_rule)
 
 
 def postprocess(outputs: dict, prompts=None, **kw) -> list:

@@ -11,7 +11,8 @@ LiDAR and radar are sampled on their BEV maps: ``ref[..., :2]`` is directly the 
 location of docs/interfaces.md.  The camera is sampled around each reference point projected
 into the image with ``lidar2img`` (DETR3D conventions, :func:`project_to_image`).
 
-Variant strings (``ModelConfig.sampler``):
+Variant strings (``ModelConfig.sampler``, parsed by ``SAMPLERS.parse``): a registered name and
+its flags.
 
 * ``lrps`` -- Language-Routed Property Sampler, Eq. 1-7 (:class:`LRPS`).  Options
   ``no_modulation`` (G_m = 1: plain deformable attention), ``shared_projection`` (one phi for
@@ -35,7 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .deform_attn import flatten_maps, init_circle_offsets, level_normalizer, ms_deform_attn_maps
-from .registry import Registry, parse_spec
+from .registry import Registry
 
 SAMPLERS = Registry("sampler")
 DEPTH_EPS = 1e-5
@@ -189,7 +190,11 @@ class _Sampler(nn.Module):
             raise ValueError("no modality present: at least one sensor's maps are needed")
 
 
-@SAMPLERS.register("lrps")
+LRPS_FLAGS = ("no_modulation", "shared_projection", "fixed_temperature",
+              "modulation_after_softmax")
+
+
+@SAMPLERS.register("lrps", options=("text_hidden",), flags=LRPS_FLAGS)
 class LRPS(_Sampler):
     """Language-Routed Property Sampler (Eq. 1-7).
 
@@ -203,8 +208,6 @@ class LRPS(_Sampler):
     (camera); camera outputs of queries that project outside the image are zero.
     """
     text_aware = True
-    OPTIONS = ("no_modulation", "shared_projection", "fixed_temperature",
-               "modulation_after_softmax")
 
     def __init__(self, modalities, dim, heads, points, levels, text_hidden: int = 128,
                  no_modulation=False, shared_projection=False, fixed_temperature=False,
@@ -255,7 +258,6 @@ class LRPS(_Sampler):
 class MAFS(_Sampler):
     """FUTR3D's modality-agnostic feature sampler: deformable BEV attention for LiDAR and radar,
     DETR3D point sampling for the camera; no text."""
-    OPTIONS = ()
 
     def __init__(self, modalities, dim, heads, points, levels):
         super().__init__(modalities, dim, heads, points, levels)
@@ -280,7 +282,6 @@ class MAFS(_Sampler):
 @SAMPLERS.register("detr3d")
 class DETR3DSampler(_Sampler):
     """DETR3D single-point projection sampling for every modality (BEV: the point's (x, y))."""
-    OPTIONS = ()
 
     def __init__(self, modalities, dim, heads, points, levels):
         super().__init__(modalities, dim, heads, points, levels)
@@ -297,30 +298,15 @@ class DETR3DSampler(_Sampler):
         return outs, info
 
 
-def check_sampler_spec(spec: str) -> tuple[str, dict]:
-    """Validate a sampler variant string; returns (name, keyword options)."""
-    name, opts = parse_spec(spec)
-    cls = SAMPLERS.get(name)
-    bad = [k for k in opts if k not in cls.OPTIONS]
-    if bad:
-        raise ValueError(f"sampler {spec!r}: unknown option(s) {bad}; "
-                         f"{name} accepts {list(cls.OPTIONS) or 'none'}")
-    bad_val = [k for k, v in opts.items() if v is not True]
-    if bad_val:
-        raise ValueError(f"sampler {spec!r}: options {bad_val} are flags and take no value")
-    return name, {k: True for k in opts}
-
-
 def build_sampler(spec: str, modalities, dim: int, heads: int, points: int, levels: dict,
-                  text_hidden: int = 128) -> nn.Module:
-    """``build_sampler("lrps:no_modulation", ("lidar",), 256, 8, 4, {"lidar": 4})``."""
-    name, kw = check_sampler_spec(spec)
-    cls = SAMPLERS.get(name)
-    if name == "lrps":
-        kw["text_hidden"] = text_hidden
-    return cls(modalities, dim, heads, points, levels, **kw)
+                  **options) -> nn.Module:
+    """``build_sampler("lrps:no_modulation", ("lidar",), 256, 8, 4, {"lidar": 4})``; the flags
+    come from the variant string, ``options`` are the sampler's own config fields
+    (``SAMPLERS.options_of(name, model_cfg)``: ``text_hidden`` for LRPS)."""
+    name, flags = SAMPLERS.parse(spec)
+    return SAMPLERS.get(name)(modalities, dim, heads, points, levels, **options, **flags)
 
 
 __all__ = ["SAMPLERS", "SamplerContext", "LRPS", "MAFS", "DETR3DSampler", "DeformBranch",
-           "PointBranch", "build_sampler", "check_sampler_spec", "project_to_image",
+           "PointBranch", "LRPS_FLAGS", "build_sampler", "project_to_image",
            "denormalize", "anchor_2d"]

@@ -54,9 +54,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .backbones import load_state_dict_file
+from .registry import Registry
+
 __all__ = ["TextFeatures", "TextEncoder", "MiniLMTextEncoder", "CLIPTokenizer", "CLIPTextTransformer",
            "CLIPTextEncoder", "SmallTextEncoder", "NullTextEncoder", "TEXT_ENCODERS",
-           "TextEncoderError", "TextEncoderFileError", "build_text_encoder", "check_text_options",
+           "TextEncoderError", "TextEncoderFileError", "build_text_encoder", "masked_mean", "check_text_options",
            "minilm_model_path", "clip_vocab_path", "small_tokenize"]
 
 
@@ -103,10 +106,16 @@ def _check_prompts(prompts: Sequence[str | None]) -> list[str]:
     return out
 
 
-def _masked_mean(x: torch.Tensor, pad_mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``x (B, L, C)`` over the positions where ``pad_mask (B, L)`` is False -> ``(B, C)``."""
+def masked_mean(x: torch.Tensor, pad_mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean of ``x (B, L, C)`` over the positions where ``pad_mask (B, L)`` is False -> ``(B, C)``
+    (0 where every position is padding; the plain mean when ``pad_mask`` is None)."""
+    if pad_mask is None:
+        return x.mean(1)
     w = (~pad_mask).to(x.dtype).unsqueeze(-1)  # (B, L, 1)
     return (x * w).sum(1) / w.sum(1).clamp(min=1.0)
+
+
+TEXT_ENCODERS = Registry("text encoder")   # minilm | clip | small | none, registered below
 
 
 class TextEncoder(nn.Module):
@@ -146,6 +155,7 @@ def minilm_model_path() -> Path:
     return path
 
 
+@TEXT_ENCODERS.register("minilm")
 class MiniLMTextEncoder(TextEncoder):
     """all-MiniLM-L6-v2 token features + mean-pooled global vector, projected to ``out_dim``.
 
@@ -242,7 +252,7 @@ class MiniLMTextEncoder(TextEncoder):
         else:
             hidden, pad = self._encode(prompts)
         tokens = self.proj(hidden)  # (B, L, out_dim)
-        return TextFeatures(tokens, pad, _masked_mean(tokens, pad))
+        return TextFeatures(tokens, pad, masked_mean(tokens, pad))
 
 
 # ------------------------------------------------------------------------------------- CLIP
@@ -482,8 +492,6 @@ class CLIPTextTransformer(nn.Module):
 
 def _read_clip_state_dict(path: Path) -> tuple[dict[str, torch.Tensor], bool]:
     """``(state dict, is_torchscript)`` of a CLIP checkpoint file (see CLIPTextEncoder)."""
-    from .backbones import load_state_dict_file
-
     try:
         return load_state_dict_file(path, "model.text_options.clip_checkpoint"), False
     except ValueError as first:
@@ -496,6 +504,7 @@ def _read_clip_state_dict(path: Path) -> tuple[dict[str, torch.Tensor], bool]:
                                    f"{_first_line(cause)}") from None
 
 
+@TEXT_ENCODERS.register("clip")
 class CLIPTextEncoder(TextEncoder):
     """CLIP ViT-B/32 text tower + tokenizer, projected to ``out_dim``.
 
@@ -597,6 +606,7 @@ def small_tokenize(text: str) -> list[str]:
     return _SMALL_PATTERN.findall(text.lower())
 
 
+@TEXT_ENCODERS.register("small")
 class SmallTextEncoder(TextEncoder):
     """Small trainable word-level encoder (fast on CPU; no fitting, no files).
 
@@ -641,10 +651,11 @@ class SmallTextEncoder(TextEncoder):
         x = self.emb_a(ids[..., 0]) + self.emb_b(ids[..., 1]) + self.pos[:ids.shape[1]]  # (B, L, width)
         x = self.encoder(x, src_key_padding_mask=pad)
         tokens = self.proj(self.norm(x)).masked_fill(pad.unsqueeze(-1), 0.0)  # (B, L, out_dim)
-        return TextFeatures(tokens, pad, _masked_mean(tokens, pad))
+        return TextFeatures(tokens, pad, masked_mean(tokens, pad))
 
 
 # ------------------------------------------------------------------------------------- none
+@TEXT_ENCODERS.register("none")
 class NullTextEncoder(TextEncoder):
     """Text-free control: one valid zero token and a zero global vector for every prompt; the
     prompts are never read (only their count)."""
@@ -661,13 +672,8 @@ class NullTextEncoder(TextEncoder):
                             z.new_zeros(B, self.out_dim))
 
 
-TEXT_ENCODERS: dict[str, type[TextEncoder]] = {
-    "minilm": MiniLMTextEncoder, "clip": CLIPTextEncoder, "small": SmallTextEncoder, "none": NullTextEncoder,
-}
-
-
 def _option_names(name: str) -> list[str]:
-    return sorted(TEXT_ENCODERS[name].options())
+    return sorted(TEXT_ENCODERS.get(name).options())
 
 
 def _check_keys(name: str, keys, where: str, root: str) -> None:
@@ -719,7 +725,7 @@ def _typed(value, typ):
 
 
 def _check_types(name: str, options: dict, where: str) -> dict:
-    params = TEXT_ENCODERS[name].options()
+    params = TEXT_ENCODERS.get(name).options()
     out = {}
     for key, value in options.items():
         typ = params[key].annotation
@@ -776,4 +782,4 @@ def build_text_encoder(name: str, out_dim: int = 256, **kw) -> TextEncoder:
     sections of options per encoder name (checked by :func:`check_text_options`)."""
     if name not in TEXT_ENCODERS:
         raise ValueError(f"unknown text encoder {name!r}; choose one of {sorted(TEXT_ENCODERS)}")
-    return TEXT_ENCODERS[name](out_dim=out_dim, **check_text_options(name, kw))
+    return TEXT_ENCODERS.get(name)(out_dim=out_dim, **check_text_options(name, kw))

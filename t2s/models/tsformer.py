@@ -35,9 +35,11 @@ from torch import nn
 from ..sensors import MODALITIES
 from .config import ModelConfig
 from .decoder import CrossStage, DecoderLayer, GroundingDecoder
-from .fusion import build_fusion
+from .encoders import build_encoders
+from .fusion import FUSIONS, build_fusion
 from .heads import GroundingHeads, inverse_sigmoid, prior_bias
-from .samplers import SamplerContext, build_sampler
+from .samplers import SAMPLERS, SamplerContext, build_sampler
+from .text import build_text_encoder
 
 
 class HeatmapQueryInit(nn.Module):
@@ -186,41 +188,18 @@ class TSFormer(nn.Module):
         return out
 
 
-def build_encoders(cfg: ModelConfig) -> dict:
-    from .backbones import build_camera_encoder
-    from .point_encoders import build_lidar_encoder, build_radar_encoder
-    enc = {}
-    for m in cfg.modalities:
-        if m == "camera":
-            enc[m] = build_camera_encoder(depth=cfg.camera_depth, out_channels=cfg.dim,
-                                          num_levels=cfg.camera_levels,
-                                          pretrained=cfg.camera_pretrained or None,
-                                          base_channels=cfg.camera_base_channels,
-                                          backbone=cfg.camera_backbone)
-        elif m == "lidar":
-            enc[m] = build_lidar_encoder(
-                point_range=cfg.point_range, pillar_size=cfg.lidar_pillar,
-                bev_channels=cfg.lidar_bev_channels, bev_blocks=cfg.lidar_bev_blocks,
-                bev_strides=(2,) * len(cfg.lidar_bev_channels), out_channels=cfg.dim,
-                num_levels=cfg.lidar_levels,
-                max_points_per_pillar=cfg.lidar_max_points_per_pillar or None)
-        else:
-            enc[m] = build_radar_encoder(point_range=cfg.point_range,
-                                         pillar_size=cfg.radar_pillar, out_channels=cfg.dim,
-                                         num_levels=cfg.radar_levels)
-    return enc
-
-
 def build_decoder(cfg: ModelConfig) -> GroundingDecoder:
+    """Decoder layers (sampler and fusion of each from the registries, with their options
+    read from the config fields of the same names) and the heads."""
     mods, levels = cfg.modalities, cfg.levels()
 
     def sampler(spec):
         return build_sampler(spec, mods, cfg.dim, cfg.num_heads, cfg.num_points, levels,
-                             text_hidden=cfg.text_hidden)
+                             **SAMPLERS.options_of(SAMPLERS.parse(spec)[0], cfg))
 
-    def fusion(spec):
-        return build_fusion(spec, mods, cfg.dim, cfg.num_heads, cfg.ffn_dim, cfg.dropout,
-                            **cfg.fusion_defaults())
+    def fusion(name):
+        return build_fusion(name, mods, cfg.dim, cfg.num_heads, cfg.ffn_dim, cfg.dropout,
+                            **FUSIONS.options_of(name, cfg))
 
     if cfg.layout == "per_layer":
         pre, specs = None, (cfg.sampler, cfg.fusion)
@@ -237,7 +216,6 @@ def build_model(cfg: ModelConfig, text_encoder: nn.Module | None = None) -> TSFo
     """TSFormer from a validated :class:`ModelConfig` (``text_encoder`` overrides the built one)."""
     cfg.validate()
     if text_encoder is None:
-        from .text import build_text_encoder
         opts = {} if cfg.text_encoder == "none" else dict(cfg.text_options)  # "none" takes none
         text_encoder = build_text_encoder(cfg.text_encoder, cfg.dim, **opts)
     heatmap = None

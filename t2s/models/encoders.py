@@ -1,0 +1,69 @@
+"""Sensor encoders from a :class:`t2s.models.config.ModelConfig`: one registered builder per
+modality, and one per camera backbone.
+
+``SENSOR_ENCODERS``: ``camera`` | ``lidar`` | ``radar`` -> ``builder(cfg) -> nn.Module``,
+each returning a list of ``(B, cfg.dim, H_l, W_l)`` maps (the camera from ``(B, 3, H, W)``
+images, LiDAR and radar from lists of point tensors).  ``CAMERA_BACKBONES``: the camera's
+trunk, chosen by ``model.camera_backbone`` (``resnet`` | ``efficientnet_lite0``), both into
+the same FPN (t2s.models.backbones).  A builder reads its own fields of the config (named in
+its docstring) and passes them on as plain arguments.
+"""
+from __future__ import annotations
+
+from torch import nn
+
+from .backbones import build_camera_encoder
+from .point_encoders import build_lidar_encoder, build_radar_encoder
+from .registry import Registry
+
+SENSOR_ENCODERS = Registry("sensor encoder")
+CAMERA_BACKBONES = Registry("camera backbone")
+
+
+@CAMERA_BACKBONES.register("resnet")
+def resnet_camera(cfg) -> nn.Module:
+    """ResNet (``camera_depth``, width ``camera_base_channels``) + FPN; ``camera_pretrained``
+    a local torchvision-layout checkpoint ("" = from scratch)."""
+    return build_camera_encoder(depth=cfg.camera_depth, out_channels=cfg.dim,
+                                num_levels=cfg.camera_levels,
+                                pretrained=cfg.camera_pretrained or None,
+                                base_channels=cfg.camera_base_channels, backbone="resnet")
+
+
+@CAMERA_BACKBONES.register("efficientnet_lite0")
+def efficientnet_camera(cfg) -> nn.Module:
+    """EfficientNet-Lite0 (t2s.models.efficientnet) + FPN; ``camera_pretrained`` "" = the
+    installed weights wheel's ImageNet checkpoint, "none" = no weights."""
+    return build_camera_encoder(out_channels=cfg.dim, num_levels=cfg.camera_levels,
+                                pretrained=cfg.camera_pretrained or None,
+                                backbone="efficientnet_lite0")
+
+
+@SENSOR_ENCODERS.register("camera")
+def camera_encoder(cfg) -> nn.Module:
+    """``model.camera_backbone`` + FPN -> ``camera_levels`` maps."""
+    return CAMERA_BACKBONES.get(cfg.camera_backbone)(cfg)
+
+
+@SENSOR_ENCODERS.register("lidar")
+def lidar_encoder(cfg) -> nn.Module:
+    """PointPillars-style LiDAR encoder: pillars -> BEV CNN -> ``lidar_levels`` maps."""
+    return build_lidar_encoder(
+        point_range=cfg.point_range, pillar_size=cfg.lidar_pillar,
+        bev_channels=cfg.lidar_bev_channels, bev_blocks=cfg.lidar_bev_blocks,
+        bev_strides=(2,) * len(cfg.lidar_bev_channels), out_channels=cfg.dim,
+        num_levels=cfg.lidar_levels,
+        max_points_per_pillar=cfg.lidar_max_points_per_pillar or None)
+
+
+@SENSOR_ENCODERS.register("radar")
+def radar_encoder(cfg) -> nn.Module:
+    """Radar pillars (7 features a point) -> ``radar_levels`` BEV maps."""
+    return build_radar_encoder(point_range=cfg.point_range, pillar_size=cfg.radar_pillar,
+                               out_channels=cfg.dim, num_levels=cfg.radar_levels)
+
+
+def build_encoders(cfg) -> dict:
+    """``{modality: encoder}`` for the modalities of ``cfg.sensors`` (camera, LiDAR, radar
+    order, which fixes the order the parameters are drawn in)."""
+    return {m: SENSOR_ENCODERS.get(m)(cfg) for m in cfg.modalities}
