@@ -330,3 +330,34 @@ def test_fused_adamw_equals_the_per_tensor_loop():
             o.step()
     for p, q in zip(net.parameters(), twin.parameters()):
         torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-6)
+
+
+# -- data: range filter and image normalisation ------------------------------------------------
+def test_float32_range_filter_equals_the_float64_comparison():
+    import numpy as np
+
+    from t2s.data.dataset import in_range_points
+    pr = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
+    rng = np.random.default_rng(0)
+    pts = (rng.random((5000, 4)) * [60, 60, 6, 1] - [5, 30, 3.5, 0]).astype(np.float32)
+    f32 = np.float32
+    below = np.nextafter(f32(51.2), f32(0))
+    pts[:7, :3] = [[0, -25.6, -3], [51.2, 25.6, 2], [below, 0, 0], [f32(-25.6), 0, 0],
+                   [0, np.nextafter(f32(-25.6), f32(-30)), 0], [np.nan, 0, 0], [np.inf, 0, 0]]
+    r = np.asarray(pr, dtype=np.float64)                 # 7de488b
+    old = np.all((pts[:, :3] >= r[:3]) & (pts[:, :3] < r[3:]), axis=1)
+    new = in_range_points(pts, pr)
+    assert new.dtype == bool and np.array_equal(new, old)
+    assert new[2] and not new[1] and not new[5]
+    assert np.array_equal(in_range_points(pts.astype(np.float64), pr),
+                          np.all((pts[:, :3] >= r[:3]) & (pts[:, :3] < r[3:]), axis=1))
+
+
+def test_image_normalisation_is_bitwise_the_old_one():
+    import numpy as np
+
+    from t2s.data.dataset import IMAGENET_MEAN, IMAGENET_STD, _normalise
+    img = np.random.default_rng(1).integers(0, 256, (7, 9, 3), dtype=np.uint8)
+    t = torch.from_numpy(img.copy()).permute(2, 0, 1).float() / 255.0     # 7de488b
+    old = (t - torch.tensor(IMAGENET_MEAN).view(3, 1, 1)) / torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    assert torch.equal(_normalise(img), old)

@@ -82,9 +82,24 @@ def project(points, lidar2img):
 
 def in_range_points(points, point_range) -> np.ndarray:
     """(N,) bool: x, y, z inside [min, max) of point_range (6,)."""
+    p = np.asarray(points)
+    if p.dtype == np.float32 and p.ndim == 2:
+        # float32 points against each bound rounded up to float32: the same answers as the
+        # float64 comparison (no float32 lies between a bound and its round-up), ~10x faster
+        r = [_ceil_float32(float(v)) for v in point_range]
+        keep = (p[:, 0] >= r[0]) & (p[:, 0] < r[3])
+        for i in (1, 2):
+            keep &= p[:, i] >= r[i]
+            keep &= p[:, i] < r[i + 3]
+        return keep
     r = np.asarray(point_range, dtype=np.float64)
-    p = np.asarray(points)[:, :3]
-    return np.all((p >= r[:3]) & (p < r[3:]), axis=1)
+    return np.all((p[:, :3] >= r[:3]) & (p[:, :3] < r[3:]), axis=1)
+
+
+def _ceil_float32(v: float) -> np.float32:
+    """The smallest float32 >= v."""
+    f = np.float32(v)
+    return np.nextafter(f, np.float32(np.inf)) if float(f) < v else f
 
 
 def in_range_boxes(boxes, point_range) -> np.ndarray:
@@ -107,10 +122,10 @@ def resize_image(image: torch.Tensor, scale: float):
 
 def _normalise(image_uint8: np.ndarray) -> torch.Tensor:
     """(H, W, 3) uint8 RGB -> (3, H, W) float32 ImageNet-normalised."""
-    t = torch.from_numpy(np.array(image_uint8, dtype=np.uint8, copy=True)).permute(2, 0, 1).float() / 255.0
-    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-    return (t - mean) / std
+    t = torch.from_numpy(np.array(image_uint8, dtype=np.uint8, copy=True)).permute(2, 0, 1)
+    t = t.contiguous().float().div_(255.0)             # in place: the same values, fewer copies
+    return t.sub_(torch.tensor(IMAGENET_MEAN).view(3, 1, 1)).div_(
+        torch.tensor(IMAGENET_STD).view(3, 1, 1))
 
 
 # -- datasets ---------------------------------------------------------------------------------------
