@@ -152,6 +152,17 @@ def test_tagged_cues_of_a_written_root_pass_the_rule(root):
     assert checked["lidar"] >= 5 and checked["radar"] >= 2 and checked["camera"] >= 2, checked
 
 
+def test_info_reports_the_cue_mix(root, capsys):
+    from t2s.data.stats import cue_mix
+    vr = VoDRoot(root, radar=None)
+    want = Counter("+".join(sorted(vr.frame(i).cues)) or "none" for i in vr.ids)
+    got = cue_mix(root)
+    assert got["count"] == len(vr.ids) == 24
+    assert got["mix"] == {k: v / 24 for k, v in want.items()}
+    assert cli_main(["info", str(root)]) == 0
+    assert "required cues (prompt_meta, 24 prompts): " in capsys.readouterr().out
+
+
 # ----- filler ------------------------------------------------------------------------------------
 CUE_WORDS = {"left", "right", "ahead", "front", "behind", "near", "nearby", "far", "close",
              "closer", "away", "distance", "metres", "meters", "m", "around", "moving", "move",
@@ -328,3 +339,33 @@ def test_shortcut_probe_finds_a_planted_shortcut(tmp_path, capsys):
 def test_fresh_root_has_few_shortcuts(root, capsys):
     got = _rates(_load_probe(), root, capsys)
     assert got.get("radar", 0.0) <= 20.0 and got.get("camera", 0.0) <= 20.0, got
+
+
+# ----- frozen defaults ---------------------------------------------------------------------------
+def _defaults() -> dict:
+    import dataclasses
+
+    from t2s.data.synth import prompts, radar, scene, writer
+    from t2s.data.synth.lidar import LidarConfig
+    return {"scene": {k: getattr(scene, k) for k in dir(scene) if k.startswith("P_")}
+            | {"PED_HEADING": scene.PED_HEADING, "JAM_GAP": scene.JAM_GAP},
+            "radar": dataclasses.asdict(radar.RadarConfig()) | {"RCS_CLASS": radar.RCS_CLASS},
+            "lidar": dataclasses.asdict(LidarConfig()),
+            "prompts": {"PROPOSAL": {"+".join(k): v for k, v in prompts.PROPOSAL.items()},
+                        "CLASS_WEIGHTS": prompts.CLASS_WEIGHTS,
+                        "DISTANCE_BANDS": prompts.DISTANCE_BANDS},
+            "writer": {"MIN_LIDAR_HITS": writer.MIN_LIDAR_HITS,
+                       "SPLIT_FRACTIONS": writer.SPLIT_FRACTIONS}}
+
+
+FROZEN_V2 = "9f9a09a43f"     # first hex digits of the sha256 of _defaults() for version 2
+
+
+def test_the_defaults_are_frozen_with_the_version():
+    """A default that changes changes the benchmark: it goes with a new writer.VERSION (and
+    re-measured README / RESULTS figures), never silently."""
+    import hashlib
+    text = json.dumps(_defaults(), sort_keys=True, default=list)
+    digest = hashlib.sha256(text.encode()).hexdigest()[:10]
+    assert (VERSION, digest) == (2, FROZEN_V2), \
+        f"generator defaults changed ({digest}): bump writer.VERSION and re-measure; {text}"

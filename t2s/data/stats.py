@@ -16,6 +16,7 @@ import numpy as np
 
 from ..geometry import (count_points_in_boxes, points_in_boxes, radar_to_lidar_transform,
                         transform_points)
+from ..errors import DataError
 from .vod import RADAR_FOLDERS, VoDRoot
 
 SENSOR_COLUMNS = ("R1", "R3", "R5", "LiDAR")
@@ -132,6 +133,32 @@ def prompt_lengths(root, split=None, limit=None) -> dict:
     return {"count": len(words), "mean": float(np.mean(words)), "median": float(np.median(words))}
 
 
+def cue_mix(root, split=None, limit=None) -> dict:
+    """Share of prompts per required-cue set, from the ``prompt_meta`` sidecars of a synthetic
+    root: ``{"count": prompts with a sidecar, "mix": {"camera+lidar": share, ...}}`` (``none``
+    for a prompt without required cues)."""
+    vr = _as_root(root)
+    sets = []
+    for fid, s in _frame_ids(vr, split, limit):
+        p = vr._find_meta(s, "prompt_meta", fid, ".json")
+        if p is None:
+            continue
+        cues = _read_meta(p).get("cues") or []
+        sets.append("+".join(sorted(cues)) or "none")
+    c = Counter(sets)
+    return {"count": len(sets),
+            "mix": {k: v / len(sets) for k, v in sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))}}
+
+
+def _read_meta(path) -> dict:
+    import json
+    try:
+        data = json.loads(Path(path).read_text())
+    except ValueError as e:
+        raise DataError(f"{path}: invalid JSON ({e})") from None
+    return data if isinstance(data, dict) else {}
+
+
 def collect_stats(root, radars=None, limit=None) -> dict:
     """Everything ``t2s info`` prints, as a JSON-able dict."""
     vr = _as_root(root)
@@ -153,6 +180,7 @@ def collect_stats(root, radars=None, limit=None) -> dict:
         "prompts": {"root_has_prompts": vr.has_prompts, **prompt_lengths(vr, None, limit)},
         "objects_per_class": dict(sorted(per_class.items(), key=lambda kv: (-kv[1], kv[0]))),
         "referred_objects": int(sum(per_class.values())),
+        "cues": cue_mix(vr, None, limit),
         "table2": table2(vr, counts=counts),
     }
 
@@ -172,6 +200,13 @@ def format_stats(st: dict) -> str:
                      f"  (paper: {PAPER_PROMPT_WORDS['mean']} / {PAPER_PROMPT_WORDS['median']:.0f})")
     else:
         lines.append("prompts: none found")
+    if st.get("cues", {}).get("count"):
+        mix = st["cues"]["mix"]
+        lines.append(f"required cues (prompt_meta, {st['cues']['count']} prompts): "
+                     + ", ".join(f"{k} {100 * v:.1f} %" for k, v in mix.items()))
+    if st["frames_with_labels"]:
+        lines.append(f"referred objects per labelled frame: "
+                     f"{st['referred_objects'] / st['frames_with_labels']:.2f}")
     lines.append(f"objects in label_2 (the referred ones in a grounding release), per class; "
                  f"{st['referred_objects']} in all:")
     for k, v in st["objects_per_class"].items():
