@@ -400,3 +400,24 @@ def test_report_says_when_no_box_passed_the_score_threshold(untrained_run, tmp_p
     assert main(["evaluate", ckpt, "--out", str(out), "--set", "eval.score_threshold=0"]) == 0
     assert "note:" not in capsys.readouterr().out
     assert json.loads((out / "report.json").read_text())["notes"] == []
+
+
+def test_failed_train_leaves_no_new_folder(synth6, tmp_path):
+    """Training that fails before its first checkpoint (a bad label in a training frame)
+    removes the run folder it created; an existing folder keeps only what it held."""
+    from t2s.cli import main
+    root = tmp_path / "root"
+    shutil.copytree(synth6, root, symlinks=True)
+    for fid in (root / "lidar" / "ImageSets" / "train.txt").read_text().split():
+        p = root / "lidar" / "training" / "label_2" / f"{fid}.txt"
+        if p.read_text().strip():
+            p.write_text(_set(p.read_text().splitlines()[0], "h", "-1") + "\n")
+    out = tmp_path / "runs" / "new"
+    args = ["train", "--config", "tiny", f"data.root={root}", "train.max_steps=2",
+            "--out", str(out), "--no-progress"]
+    assert main(args) == 2
+    assert not out.exists() and not out.parent.exists()
+    out.mkdir(parents=True)
+    (out / "notes.txt").write_text("mine")
+    assert main(args) == 2
+    assert _siblings(out) == ["notes.txt"]

@@ -10,6 +10,13 @@ from __future__ import annotations
 
 import os
 import shlex
+import sys
+
+from ..config import ConfigError, load_config
+from ..engine.checkpoint import CheckpointError
+from ..engine.train import TrainingInterrupted, train
+from ..errors import DataError
+from .outdir import removing_on_failure
 
 
 def add_arguments(p):
@@ -48,16 +55,11 @@ def interrupted_message(e, args) -> str:
 
 
 def run(args) -> int:
-    import sys
-
-    from ..config import ConfigError, load_config
-    from ..engine.checkpoint import CheckpointError
-    from ..engine.train import TrainingInterrupted, train
-    from ..errors import DataError
-
     try:
         cfg = load_config(args.config, list(args.overrides) + list(args.more_overrides))
-        summary = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+        # a run that fails before its first checkpoint leaves no folder (or nothing it added)
+        with removing_on_failure(args.out, keep=lambda p: (p / "checkpoint").exists()):
+            summary = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
     except (ConfigError, CheckpointError, DataError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
