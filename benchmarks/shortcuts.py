@@ -98,8 +98,9 @@ def _features(frames, sensor) -> list:
     """Per frame: (N, F) feature tuples for the sensor's rule (coarse to fine)."""
     if sensor == "camera":
         refl = np.concatenate([f["attrs"]["refl"] for f in frames])
-        edges = np.nanquantile(refl, np.linspace(0, 1, REFL_BINS + 1)[1:-1]) if np.isfinite(refl).any() \
-            else np.zeros(REFL_BINS - 1)
+        edges = np.zeros(REFL_BINS - 1)
+        if np.isfinite(refl).any():
+            edges = np.nanquantile(refl, np.linspace(0, 1, REFL_BINS + 1)[1:-1])
     out = []
     for f in frames:
         a = f["attrs"]

@@ -17,17 +17,17 @@ are the cues of its filters, and every filter is *required* (:func:`required`):
 
 * it is necessary: the scene holds a same-class candidate that passes all the *other*
   filters but not this one (a distractor that only this filter excludes);
-* no other sensor already tells the referred objects from the distractors it excludes.  A
-  radar or camera filter counts only when one of its excluded distractors is a *LiDAR twin*
-  of a referred object: the same lane or band, side, heading sector, size class, distance
-  band and height class (:func:`lidar_signature`), so that nothing the LiDAR sees separates
-  the two and only motion (or colour) does.  A LiDAR filter counts only when one of its
-  excluded distractors has a referred object's colour (what the camera alone shows), so
-  that the image's colours do not already answer it.
+* no other sensor already tells the referred objects from the distractors it excludes
+  (:func:`separated_by`).  A radar or camera filter counts only when no LiDAR-visible
+  attribute separates them: for each of lane or band, side, heading sector, size class,
+  distance band and height class (:func:`visible_classes`) some referred object and some
+  excluded distractor share a class.  A LiDAR filter counts only when colour (what the
+  camera alone shows) does not separate them in the same way.
 
-A filter without such a twin would be a cue that the prompt does not need (moving cars in
-the lane against parked ones in the bay: the lane answers it), so the sampler drops that
-meaning and draws another.
+A filter that fails this would be a cue the prompt does not need (moving cars in the lane
+against parked ones in the bay: the lane answers it), so the sampler drops that meaning and
+draws another; it starts from an anchor object that has a same-class twin (same lane, side,
+heading, size and height class) differing in what the radar or camera cue reads.
 
 The text is written from a small grammar (lead-ins, determiners, class synonyms, several
 paraphrases per filter, clause orders, question and statement forms, neutral tails) so that

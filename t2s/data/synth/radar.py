@@ -33,10 +33,13 @@ points per referred Car / Pedestrian / Cyclist box for 1, 3 and 5 scans fall wit
 were set against the two real frames of ``../shared/vod_example`` (single scan: returns per
 scan, frame mean RCS, share of returns with RCS > 0 inside and outside the boxes, in-box RCS
 of pedestrians and cyclists against the frame mean, moving clutter, median range;
-``benchmarks/radar_vs_vod.py``, the table in benchmarks/RESULTS.md).  ``scan_dt`` = 0.15 s is longer than one period of VoD's ~13 Hz radar: with a single
-sensor period the simulated 3- and 5-scan counts of cars and cyclists grow almost linearly,
-while the real ones grow far less (Cyclist 9.3 -> 11.3 -> 14.8).  Changing these constants
-changes the benchmark; do not tune them to a model's results.
+``benchmarks/radar_vs_vod.py``, the table in benchmarks/RESULTS.md).  ``scan_dt`` = 0.15 s is
+longer than one period of VoD's ~13 Hz radar: with a single sensor period the simulated 3-
+and 5-scan counts of cars and cyclists grow almost linearly, while the real ones grow far
+less (Cyclist 9.3 -> 11.3 -> 14.8); static objects still accumulate almost linearly, which
+keeps parked cars' 3-scan counts high (Car R3 about 1.4x the paper's).  Changing these
+constants changes the benchmark (and goes with a new generator version); do not tune them
+to a model's results.
 """
 from __future__ import annotations
 

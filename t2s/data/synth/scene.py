@@ -369,15 +369,18 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
                     tail = xc - sgn * lwh[0] / 2
                 x = xc - sgn * (lwh[0] / 2 + rng.uniform(*JAM_GAP))
             for _ in range(rng.poisson(0.8)):            # rolling up to the tail
-                speed = rng.uniform(max(1.5, ego_speed), 6.0) if lane == "ego_lane" else rng.uniform(1.5, 6.0)
+                # in the ego lane no slower than the ego behind them
+                speed = rng.uniform(max(1.5, ego_speed) if lane == "ego_lane" else 1.5, 6.0)
                 x = tail - sgn * (speed * duration + 3.0 + rng.uniform(0.0, 15.0))
                 if lane == "ego_lane" and x < x_min:
                     continue
                 car(x, speed)
             if junction:                                 # cleared the junction before red
                 for _ in range(rng.poisson(0.5)):
-                    x = (stop_ego + layout.cross_width + 4.0 + rng.uniform(0, 20.0)) if lane == "ego_lane" \
-                        else rng.uniform(6.0, layout.cross_x - layout.cross_width / 2)
+                    if lane == "ego_lane":
+                        x = stop_ego + layout.cross_width + 4.0 + rng.uniform(0, 20.0)
+                    else:
+                        x = rng.uniform(6.0, layout.cross_x - layout.cross_width / 2)
                     car(x, rng.uniform(4.0, 11.0))
         else:
             for _ in range(rng.poisson(3.0 if lane == "oncoming_lane" else 2.0)):
@@ -462,7 +465,8 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
         for _ in range(rng.poisson(1.2)):
             cls = ("bicycle", "bicycle", "bicycle_rack", "moped_scooter", "human_depiction")[rng.integers(5)]
             yaw = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2]) + rng.normal(0, 0.05)
-            add(cls, rng.uniform(2.0, x_hi), rng.uniform(min(lo, hi) + 0.6, max(lo, hi) - 0.6), yaw, (0, 0, 0), side)
+            add(cls, rng.uniform(2.0, x_hi), rng.uniform(min(lo, hi) + 0.6, max(lo, hi) - 0.6), yaw,
+                (0, 0, 0), side)
     # side street: its traffic crosses on red for the main street and waits on green
     if junction:
         cx = layout.cross_x
@@ -475,10 +479,11 @@ def make_scene(rng, scene_id: int, frames_per_scene: int = 10, frame_dt: float =
             if main_red:
                 y, speed = rng.uniform(-12.0, 14.0), rng.uniform(3.0, 9.0)
             else:   # waiting before the main street, in its own lane of the side street
-                y = (near_edge - rng.uniform(3.0, 9.0)) if towards_left else (far_edge + rng.uniform(3.0, 9.0))
+                y = near_edge - rng.uniform(3.0, 9.0) if towards_left else far_edge + rng.uniform(3.0, 9.0)
                 speed = 0.0
             dx = 1.6 if towards_left else -1.6       # keep right
-            i = add(cls, cx + dx + rng.normal(0, 0.3), y, yaw, _heading_velocity(yaw, speed), "cross_street")
+            i = add(cls, cx + dx + rng.normal(0, 0.3), y, yaw, _heading_velocity(yaw, speed),
+                    "cross_street")
             if i is not None and cls == "Cyclist":
                 _rider_of(rng, objs, i, "cross_street")
     # poles / tree trunks along the kerbs
