@@ -6,7 +6,6 @@ Notebook cells only call these functions (DESIGN.md: logic that a test should co
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import time
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .data.synth.writer import SynthSpec, spec_params, version_problem, write_root
 from .data.vod import with_prompt  # noqa: F401  (notebooks call wb.with_prompt)
 from .notebook_params import resolve
 
@@ -39,7 +39,6 @@ def ensure_synthetic(root, frames: int, seed: int = 0, image_scale: float = 0.25
     (a bigger set serves a smaller request).  A root of another generator version (an older
     t2s wrote it) is written anew: its generated folders and ``synth.json`` are removed first.
     """
-    from .data.synth.writer import SynthSpec, spec_params, version_problem
     root = resolve(root)
     meta = synthetic_meta(root)
     if meta and version_problem(meta):   # written by an older t2s: write it anew, same size
@@ -64,17 +63,10 @@ def ensure_synthetic(root, frames: int, seed: int = 0, image_scale: float = 0.25
             f"{', '.join(f'{k} {meta.get(k)!r}' for k in diff)} (asked: "
             f"{', '.join(f'{k} {want[k]!r}' for k in diff)}); set synthetic_frames = 0 to read "
             f"the root as it is, or point data_root at an empty folder for a new set")
-    frames, seed, image_scale = spec.frames, spec.seed, spec.image_scale
-    from .cli import main as cli_main
-    log(f"[data] synthetic set: {frames} frames (seed {seed}, image scale {image_scale}) "
-        f"in {root}")
+    log(f"[data] synthetic set: {spec.frames} frames (seed {spec.seed}, image scale "
+        f"{spec.image_scale}) in {root}")
     t0 = time.monotonic()
-    argv = ["synth", str(root), "--frames", str(frames), "--seed", str(seed),
-            "--image-scale", str(image_scale), "--frames-per-scene", str(spec.frames_per_scene)
-            ] + ([] if progress else ["--quiet"])
-    rc = cli_main(argv)
-    if rc:
-        raise RuntimeError(f"python -m t2s {' '.join(argv)} failed with exit status {rc}")
+    write_root(root, spec, progress=progress)
     log(f"[data] ready in {time.monotonic() - t0:.1f} s")
     return root
 
@@ -121,16 +113,15 @@ def frame_batch(frame, cfg) -> dict:
 
 
 def predict(model, cfg, batch, drop=()) -> tuple[dict, list]:
-    """(raw outputs, detections) with the config's post-processing; ``drop`` removes
-    modalities at inference."""
+    """(raw outputs, detections) with the run's post-processor (its config's ``eval``
+    section, t2s.models.postprocess.build_postprocessor); ``drop`` removes modalities at
+    inference."""
     import torch
 
-    from .models.postprocess import postprocess
+    from .models.postprocess import build_postprocessor
     with torch.no_grad():
         out = model(batch, drop=tuple(drop))
-    kw = postprocess_kwargs(cfg)
-    dets = postprocess(out, batch["prompts"], **kw)
-    return out, dets
+    return out, build_postprocessor(cfg)(out, batch["prompts"])
 
 
 class RunPredictor:
@@ -166,21 +157,6 @@ class RunPredictor:
 def predictors(checkpoints: dict, device: str = "cpu") -> dict:
     """``{name: run folder or checkpoint}`` -> ``{name: RunPredictor}`` for the explorer."""
     return {name: RunPredictor(path, device) for name, path in checkpoints.items()}
-
-
-def postprocess_kwargs(cfg) -> dict:
-    """Post-processing keywords from the config's ``eval`` section (only those it has)."""
-    import inspect
-
-    from .models.postprocess import PostProcessor
-    accepted = set(inspect.signature(PostProcessor).parameters)
-    ev = dataclasses.asdict(cfg.eval) if dataclasses.is_dataclass(cfg.eval) else {}
-    kw = {k: v for k, v in ev.items() if k in accepted}
-    if "point_range" in accepted:
-        kw["point_range"] = tuple(cfg.model.point_range)
-    if "class_rule" in accepted:
-        kw["class_rule"] = cfg.model.class_rule
-    return kw
 
 
 def drop_for(sensors: str, model_modalities) -> tuple:
