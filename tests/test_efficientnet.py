@@ -73,6 +73,10 @@ def test_a_checkpoint_that_does_not_match_is_one_line_naming_the_option(weights,
     with pytest.raises(CameraWeightsError,
                        match=r"model.camera_pretrained: .*nope.pth does not exist"):
         build_efficientnet_lite0(tmp_path / "nope.pth")
+    (tmp_path / "junk.pth").write_text("not a checkpoint")
+    with pytest.raises(CameraWeightsError, match=r"model.camera_pretrained: cannot read "
+                                                 r".*junk.pth as a PyTorch state dict \("):
+        build_efficientnet_lite0(tmp_path / "junk.pth")
 
 
 def test_without_the_wheel_the_error_names_the_option(monkeypatch):

@@ -274,7 +274,7 @@ class EfficientNetLite0(nn.Module):
         except Exception as exc:  # noqa: BLE001 - re-raised as one line naming the file
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise CameraWeightsError(f"{option}: cannot read {path} as a PyTorch state "
-                                     f"dict: {first}") from None
+                                     f"dict ({type(exc).__name__}: {first})") from None
         if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
             raise CameraWeightsError(f"{option}: {path} does not hold a state dict of tensors")
         own = self.state_dict()
