@@ -185,7 +185,7 @@ class VoDRoot:
             raise DataError(f"{self.lidar_dir / 'training'}: folder is missing "
                             f"(not a View-of-Delft root: expected lidar/training/velodyne ...)")
         if (self.root / "synth.json").is_file():   # a synthetic root of another generator version
-            from .synth.writer import version_problem
+            from .synth.writer import version_problem  # lazy: the generator, for synthetic roots
             problem = version_problem(_read_json(self.root / "synth.json"))
             if problem:
                 raise DataError(f"{self.root / 'synth.json'}: {problem}")

@@ -13,8 +13,8 @@ import io
 
 import numpy as np
 
+from ...geometry import box_corners, invert_transform, project_to_image, transform_points
 from ..calib import Calib
-from ...geometry import invert_transform, transform_points
 from . import rays as R
 from .scene import Layout, Snapshot
 
@@ -53,7 +53,6 @@ def _pixel_rays(calib: Calib, size):
 
 
 def _selector(calib: Calib, size):
-    from ...geometry import box_corners, project_to_image
     W, H = size
     to_cam = calib.sensor_to_cam
 

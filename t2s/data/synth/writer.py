@@ -32,7 +32,7 @@ from ...geometry import (alpha_from_rot, boxes_to_2d,
                          lidar_boxes_to_camera_labels, wrap_angle)
 from ...io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from ..calib import format_calib
-from ..kitti import Labels, format_labels
+from ..kitti import Labels, format_labels, write_points
 from . import rig
 from .camera import encode_jpeg, render
 from .lidar import LidarConfig, simulate_lidar
@@ -191,7 +191,6 @@ def write_frame(root: Path, data: dict, jpeg_quality: int = 90) -> None:
     """Write one generated frame; ``prompt_meta`` last (the completion marker)."""
     fid = data["frame_id"]
     lt = root / "lidar" / "training"
-    from ..kitti import write_points
     write_points(lt / "velodyne" / f"{fid}.bin", data["lidar"])
     for sub, pts in zip(SENSOR_DIRS[1:], data["radar"]):
         write_points(root / sub / "training" / "velodyne" / f"{fid}.bin", pts)
