@@ -31,7 +31,8 @@ from .viz import plots
 #: the demo's time and size budget (measured stage times are written to demo/summary.*)
 BUDGET = {
     "frames": 500,            # synthetic frames (>= 500), 10 per street scene
-    "image_scale": 0.25,      # camera images at 484 x 304 (the lite preset's input scale)
+    "image_scale": 0.25,      # images stored at 484 x 304: lite asks for 0.5, but a root is
+                              # never enlarged, so the demo trains at quarter scale (steps/min)
     "seed": 0,
     "train_seconds": 900,     # wall-clock training budget (train.time_budget_s)
     "eval_split": "val",
