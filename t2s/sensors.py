@@ -5,12 +5,27 @@
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 MODALITIES = ("camera", "lidar", "radar")
 _TOKENS = {"C": "camera", "L": "lidar"}
 
 
-def parse_sensors(spec: str) -> tuple[tuple[str, ...], int]:
-    """``"C+L+R5"`` -> (("camera", "lidar", "radar"), 5). Order is always camera, lidar, radar.
+class SensorSet(NamedTuple):
+    """A parsed sensor string: ``modalities`` (camera, lidar, radar order) and ``radar_scans``
+    (1, 3 or 5; 5 when the set has no radar)."""
+    modalities: tuple
+    radar_scans: int
+
+    @property
+    def radar(self) -> str | None:
+        """The radar choice of the set (``"R1"`` | ``"R3"`` | ``"R5"``), None without radar."""
+        return f"R{self.radar_scans}" if "radar" in self.modalities else None
+
+
+def parse_sensors(spec: str) -> SensorSet:
+    """``"C+L+R5"`` -> SensorSet(("camera", "lidar", "radar"), 5) (a tuple: ``mods, scans =``).
+    Order is always camera, lidar, radar; the one parser of sensor strings.
 
     Raises ValueError naming the bad token; an empty set is an error.
     """
@@ -26,4 +41,4 @@ def parse_sensors(spec: str) -> tuple[tuple[str, ...], int]:
                              f"joined by '+', e.g. 'C+L+R5'")
     if not found:
         raise ValueError(f"empty sensor set {spec!r}")
-    return tuple(m for m in MODALITIES if m in found), radar_scans
+    return SensorSet(tuple(m for m in MODALITIES if m in found), radar_scans)

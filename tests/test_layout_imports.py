@@ -87,7 +87,6 @@ def test_never_rules_of_the_layout(graph):
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.xfail(reason='engine.infer <-> engine.train: removed with the config-to-parts clean-up', strict=True)
 def test_no_import_loop(graph):
     """No cycle among t2s modules, counting imports inside functions too (a package's
     ``__init__`` re-exporting its submodules is not a loop)."""

@@ -200,9 +200,9 @@ class GroundingDataset(Dataset):
                              f"{', '.join(SIDE_PROMPT_MODES)}, got {side_prompts!r}")
         self.side_prompts = side_prompts
 
-        self.modalities, scans = parse_sensors(sensors)
-        radar = f"R{scans}" if "radar" in self.modalities else None
-        self.root = vod_root if vod_root is not None else VoDRoot(root, radar=radar)
+        sensor_set = parse_sensors(sensors)
+        self.modalities = sensor_set.modalities
+        self.root = vod_root if vod_root is not None else VoDRoot(root, radar=sensor_set.radar)
         if split not in self.root.splits:
             raise DataError(f"{root}: split {split!r} not found (splits: "
                             f"{', '.join(sorted(self.root.splits))})")
@@ -232,12 +232,16 @@ class GroundingDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, int(index)])
 
     def __getitem__(self, index: int) -> dict:
+        return self.item(index)[1]
+
+    def item(self, index: int) -> tuple:
+        """``(Frame, sample dict)`` of ``index`` (evaluation keeps the frame for its records)."""
         frame = self.root.frame(self.ids[index % len(self.ids)], split=self.split)
         rng = self.rng(index)
         flip = self.flip_prob > 0 and rng.random() < self.flip_prob
-        return make_sample(frame, self.modalities, self.point_range, self.image_scale, flip,
-                           self.range_filter, self.max_lidar_points, rng,
-                           side_prompts=self.side_prompts)
+        return frame, make_sample(frame, self.modalities, self.point_range, self.image_scale,
+                                  flip, self.range_filter, self.max_lidar_points, rng,
+                                  side_prompts=self.side_prompts)
 
 
 def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,

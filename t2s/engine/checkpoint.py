@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..config import config_from_dict
 from ..io import atomic_write, flatten_dict, state_dict_mismatch
 
 FORMAT = "t2s-checkpoint"
@@ -167,7 +168,16 @@ def config_differences(saved: dict, current: dict, ignore=RESUME_MAY_DIFFER) -> 
 
 
 def check_resume_config(state: dict, current: dict) -> None:
-    diffs = config_differences(state["config"], current)
+    """Refuse to resume with a config that differs from the checkpoint's (keys added to the
+    config since the checkpoint was written count with their defaults, which are what that
+    run used: e.g. the ``train.loss`` section, once a mapping that held only the set keys)."""
+    saved = state["config"]
+    try:
+        saved = config_from_dict(saved, source=f"{state.get('path', '<checkpoint>')} (config)"
+                                 ).to_dict()
+    except ValueError:   # a config this code no longer reads: compare it as written
+        pass
+    diffs = config_differences(saved, current)
     if diffs:
         raise CheckpointError(
             f"{state.get('path', '<checkpoint>')}: checkpoint was written with another config; "

@@ -1,7 +1,8 @@
 """Evaluation of a model or a checkpoint on a split: predictions, KITTI files, the report.
 
-Pipeline per frame: ``make_sample`` (no flip; range filtering of the *inputs* as in training)
--> ``model(batch, drop)`` -> :func:`t2s.models.postprocess.postprocess` (score >= 0.1, NMS 0.2,
+Pipeline per frame: the evaluation dataset's sample (no flip; range filtering of the *inputs*
+as in training) -> ``model(batch, drop)`` -> the run's post-processor
+(:func:`t2s.models.postprocess.build_postprocessor` of the config: score >= 0.1, NMS 0.2,
 <= 300 boxes, range) -> LiDAR boxes with scores and class names -> KITTI lines with projected
 2D boxes (:func:`t2s.eval.kitti_io.write_predictions`, one file per frame, empty when no box).
 
@@ -32,23 +33,22 @@ import numpy as np
 import torch
 
 from ..config import Config, config_from_dict
-from ..data.dataset import make_sample, collate
+from ..data.dataset import build_dataset, collate
 from ..data.kitti import Labels
+from ..eval import breakdown as Bd
+from ..eval import grounding as G
+from ..eval.kitti_io import predictions_to_labels, write_predictions
+from ..eval.notes import capped_notes, prediction_notes
+from ..eval.vod_protocol import MIN_HEIGHT, evaluate_vod
 from ..io import atomic_write_json, atomic_write_text
+from ..models.postprocess import build_postprocessor
+from ..models.tsformer import build_model
 from .checkpoint import load_checkpoint, load_model_state
+from .device import to_device
 
 REPORT_KEYS = ("checkpoint", "step", "split", "frames", "sensors", "drop", "EAA", "DCA",
                "grounding", "breakdown", "dropout", "dropout_by_sensor", "notes", "warnings",
                "timing")
-
-
-def _eval_dataset(cfg: Config, split: str):
-    from ..data.dataset import GroundingDataset
-    return GroundingDataset(cfg.data.root, split, sensors=cfg.model.sensors,
-                            point_range=cfg.model.point_range,
-                            image_scale=cfg.data.image_scale, train=False,
-                            range_filter=cfg.data.range_filter,
-                            max_lidar_points=cfg.data.max_lidar_points)
 
 
 @torch.no_grad()
@@ -59,65 +59,32 @@ def predict(model, dataset, cfg: Config, drop=(), max_frames: int = 0, device="c
         {"frame_id", "frame" (t2s.data.vod.Frame), "boxes" (K, 7) LiDAR, "scores" (K,),
          "labels" (K,) class names, "top1_box" (7,), "top1_score", "top1_label"}
     """
-    from ..models.box_coder import decode_boxes
-    from ..models.postprocess import postprocess
-
     model.eval()
-    e = cfg.eval
-    ids = dataset.ids[:max_frames] if max_frames else dataset.ids
-    bs = max(1, e.batch_size)
-    out = []
-    chunks = range(0, len(ids), bs)
+    postprocessor = build_postprocessor(cfg)
+    n = min(max_frames, len(dataset.ids)) if max_frames else len(dataset.ids)
+    bs = max(1, cfg.eval.batch_size)
+    chunks = range(0, n, bs)
     if progress:
         from tqdm.auto import tqdm
         chunks = tqdm(chunks, desc=f"eval {dataset.split}", dynamic_ncols=True)
+    out = []
     for start in chunks:
-        frames = [dataset.root.frame(i, split=dataset.split) for i in ids[start:start + bs]]
-        samples = [make_sample(f, dataset.modalities, dataset.point_range, dataset.image_scale,
-                               flip=False, range_filter=dataset.range_filter,
-                               max_lidar_points=dataset.max_lidar_points,
-                               rng=dataset.rng(start + j)) for j, f in enumerate(frames)]
-        batch = collate(samples)
-        if device != "cpu":
-            from .train import to_device
-            batch = to_device(batch, torch.device(device))
+        frames, samples = zip(*(dataset.item(i) for i in range(start, min(start + bs, n))))
+        batch = to_device(collate(list(samples)), device)
         outputs = model(batch, drop=tuple(drop))
-        kept = postprocess(outputs, prompts=batch["prompts"], score_threshold=e.score_threshold,
-                           nms=e.nms, nms_threshold=e.nms_threshold, max_boxes=e.max_boxes,
-                           point_range=tuple(cfg.model.point_range),
-                           class_rule=cfg.model.class_rule)
-        logits = outputs["logits"][-1]                                 # (B, Nq)
-        codes = outputs["boxes"][-1]                                   # (B, Nq, 8)
-        top = logits.argmax(-1)                                        # (B,)
-        top_boxes = decode_boxes(codes[torch.arange(len(top)), top].float()).cpu().numpy()
-        top_scores = logits.gather(1, top[:, None])[:, 0].sigmoid().cpu().numpy()
-        top_labels = _top1_labels(outputs, top, batch["prompts"], cfg)
-        for b, (frame, res) in enumerate(zip(frames, kept)):
+        kept = postprocessor(outputs, batch["prompts"])
+        top1 = postprocessor.top1(outputs, batch["prompts"])
+        for frame, res, top in zip(frames, kept, top1):
             out.append({"frame_id": frame.frame_id, "frame": frame,
                         "boxes": res["boxes"].numpy().astype(np.float64).reshape(-1, 7),
                         "scores": res["scores"].numpy().astype(np.float64).reshape(-1),
                         "labels": np.asarray(res["labels"], dtype=str).reshape(-1),
-                        "top1_box": top_boxes[b].astype(np.float64),
-                        "top1_score": float(top_scores[b]), "top1_label": top_labels[b]})
+                        "top1_box": top["box"], "top1_score": top["score"],
+                        "top1_label": top["label"]})
     return out
 
 
-def _top1_labels(outputs, top, prompts, cfg) -> list:
-    from ..data.kitti import VOD_CLASSES
-    from ..models.postprocess import class_from_prompt
-    cls = outputs.get("class_logits")
-    names = []
-    for b in range(len(top)):
-        name = class_from_prompt(prompts[b]) if cfg.model.class_rule == "prompt" else None
-        if name is None and cls is not None:
-            idx = int(cls[-1][b, top[b]].argmax())
-            name = VOD_CLASSES[idx] if cls.shape[-1] == len(VOD_CLASSES) else str(idx)
-        names.append(name or "DontCare")
-    return names
-
-
 def _labels_of(rec) -> Labels:
-    from ..eval.kitti_io import predictions_to_labels
     f = rec["frame"]
     return predictions_to_labels(rec["boxes"], rec["scores"], rec["labels"], f.calib_lidar,
                                  f.image_size)
@@ -125,7 +92,6 @@ def _labels_of(rec) -> Labels:
 
 def write_kitti(records, folder) -> Path:
     """One KITTI prediction file per frame (empty when no box) with projected 2D boxes."""
-    from ..eval.kitti_io import write_predictions
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     for rec in records:
@@ -141,7 +107,6 @@ def score_records(records) -> dict:
     The 40 px height rule is applied in the root's own pixels: ``40 * pixel_scale`` for a
     root written at a reduced image scale (labels and predictions are in those pixels).
     """
-    from ..eval.vod_protocol import MIN_HEIGHT, evaluate_vod
     gt = [rec["frame"].labels for rec in records]
     dt = [_labels_of(rec) for rec in records]
     scales = {float(getattr(rec["frame"], "pixel_scale", 1.0)) for rec in records} or {1.0}
@@ -155,12 +120,10 @@ def score_records(records) -> dict:
 
 
 def _grounding(records, gt, dt, min_height):
-    from ..eval import grounding as G
     top1 = [rec["top1_box"][None] for rec in records]
     targets = [np.asarray(rec["frame"].boxes, dtype=np.float64).reshape(-1, 7) for rec in records]
     acc = G.grounding_accuracy(top1, targets, scene_classes=[_scene_classes(r["frame"]) for r in records],
                                target_classes=[list(r["frame"].classes) for r in records])
-    from ..eval import breakdown as Bd
     cues = [tuple(r["frame"].cues) if r["frame"].cues is not None else None for r in records]
     bd = Bd.breakdown(gt, dt, top1, targets, cues=cues,
                       classes=[list(r["frame"].classes) for r in records],
@@ -189,7 +152,7 @@ def summary_metrics(scores: dict) -> dict:
 
 def evaluate_model(model, cfg: Config, max_frames: int = 0, split: str | None = None) -> dict:
     """Periodic evaluation used by the training loop: summary numbers on the val split."""
-    ds = _eval_dataset(cfg, split or cfg.data.val_split)
+    ds = build_dataset(cfg, split or cfg.data.val_split, train=False)
     dev = next(model.parameters()).device
     recs = predict(model, ds, cfg, max_frames=max_frames, device=str(dev) if dev.type != "cpu" else "cpu")
     return summary_metrics(score_records(recs))
@@ -197,7 +160,6 @@ def evaluate_model(model, cfg: Config, max_frames: int = 0, split: str | None = 
 
 def load_for_eval(checkpoint, overrides=(), device="cpu"):
     """Model (weights loaded, eval mode) and Config from a checkpoint file or run folder."""
-    from ..models.tsformer import build_model
     state = load_checkpoint(checkpoint)
     cfg = config_from_dict(state["config"], source=f"{state['path']} (config)")
     cfg.override(overrides)
@@ -214,7 +176,7 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
     """The full report of one checkpoint; writes KITTI files, report.json and report.md."""
     model, cfg, state = load_for_eval(checkpoint, overrides, device)
     split = split or cfg.eval.split
-    ds = _eval_dataset(cfg, split)
+    ds = build_dataset(cfg, split, train=False)
     ckpt_path = Path(state["path"])
     tag = split + "".join(f"_drop-{m}" for m in drop)
     out_dir = Path(out_dir) if out_dir else ckpt_path.parent / "eval" / tag
@@ -226,7 +188,6 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
     seconds = time.perf_counter() - t0
     write_kitti(recs, out_dir / "pred")
     main = score_records(recs)
-    from ..eval.notes import capped_notes, prediction_notes
     notes = prediction_notes(recs, cfg.eval.score_threshold)
     dropout = {_drop_name(drop): summary_metrics(main)}
     # per dropped sensor, the breakdown pooled by needed sensor: does dropping the camera

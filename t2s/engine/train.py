@@ -49,6 +49,9 @@ from torch.utils.data import DataLoader, DistributedSampler
 from ..config import Config
 from ..data.dataset import build_dataset, collate
 from ..io import atomic_write_text
+from ..models import build
+from .device import to_device
+from .infer import evaluate_model
 from .checkpoint import (check_resume_config, load_checkpoint, load_model_state,
                          rng_state, save_checkpoint, set_rng_state, unwrap)
 
@@ -178,13 +181,7 @@ def build_scheduler(optimizer, tcfg, total_steps: int):
     return torch.optim.lr_scheduler.LambdaLR(optimizer, fn)
 
 
-# -- model / loss construction ------------------------------------------------------------------------
-def build_model_and_criterion(cfg: Config):
-    from ..models import build
-    model, criterion, _ = build(cfg)
-    return model, criterion
-
-
+# -- training-mode helpers ------------------------------------------------------------------------------
 def set_train_mode(model: torch.nn.Module, norm_eval: bool) -> None:
     """``model.train()``; with ``norm_eval`` every BatchNorm layer stays in eval mode (uses
     and keeps its running statistics), mmdet's ``norm_eval`` option."""
@@ -203,37 +200,11 @@ def sync_buffers(model: torch.nn.Module, dist: "Dist") -> None:
             torch.distributed.broadcast(b.data, src=0)
 
 
-def compute_losses(criterion, outputs: dict, targets, num_targets=None,
-                   heatmap_weight: float = 1.0) -> dict:
-    """Criterion losses plus the heatmap query-init loss when the model reports one
-    (``extras["heatmap_loss"]``) and the criterion has not already counted it."""
-    losses = criterion(outputs, targets, num_targets=num_targets)
-    extras = outputs.get("extras") or {}
-    if "heatmap_loss" in extras and "heatmap" not in losses and heatmap_weight > 0:
-        losses["heatmap"] = heatmap_weight * extras["heatmap_loss"]
-        losses["total"] = losses["total"] + losses["heatmap"]
-    return losses
-
-
 def global_num_targets(targets, dist: "Dist") -> float:
     """Referred boxes per process, averaged over processes (so that DDP's gradient mean
     equals the gradient of one process normalising by the global batch's box count)."""
     n = float(sum(int(t["boxes"].reshape(-1, 7).shape[0]) for t in targets))
     return dist.mean(n) if dist.enabled else n
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    if device.type == "cpu":
-        return batch
-    out = dict(batch)
-    for k in ("images", "lidar2img"):
-        if out.get(k) is not None:
-            out[k] = out[k].to(device, non_blocking=True)
-    for k in ("lidar", "radar"):
-        if out.get(k) is not None:
-            out[k] = [t.to(device, non_blocking=True) for t in out[k]]
-    out["targets"] = [{kk: vv.to(device) for kk, vv in t.items()} for t in out["targets"]]
-    return out
 
 
 # -- Ctrl-C and SIGTERM ---------------------------------------------------------------------------
@@ -390,206 +361,267 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
     (see :class:`StopSignals`).
     """
     with StopSignals(Path(out_dir) / "checkpoint") as signals:
-        return _train(cfg, out_dir, resume, progress, evaluate_fn, keep_model, signals)
+        trainer = Trainer(cfg, out_dir, resume, signals, evaluate_fn)
+        summary = trainer.run(progress)
+        if keep_model:
+            summary["model"] = trainer.model
+        return summary
 
 
-def _train(cfg: Config, out_dir, resume, progress, evaluate_fn, keep_model,
-           signals: StopSignals) -> dict:
-    out_dir = Path(out_dir)
-    tcfg = cfg.train
-    dist = setup_distributed(tcfg.device)
-    set_determinism(tcfg.deterministic, tcfg.num_threads)
-    keep_freed_memory()
-    seed_everything(tcfg.seed + dist.rank)
-    signals.rank = dist.rank
-    ckpt_path = out_dir / "checkpoint"
-    if dist.main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    dist.barrier()
-    log = JsonlLog(out_dir / "log.jsonl", dist.main)
+class Trainer:
+    """One training run in named steps: built from the config (:meth:`__init__`), started or
+    resumed, then :meth:`train_one_epoch` until the step count, the epochs or the time
+    budget run out (:meth:`train_step` each batch, :meth:`save_checkpoint` and
+    :meth:`evaluate` every ``ckpt_every`` / ``eval_every`` steps), a last checkpoint and
+    evaluation, the end record.  Its position: ``step``, ``epoch``, ``skip`` (batches of
+    ``epoch`` already done) and ``train_time`` (seconds of steps and data loading)."""
 
-    state = None
-    if resume:
-        state = load_checkpoint(ckpt_path)
-        check_resume_config(state, cfg.to_dict())
-    elif dist.main and ckpt_path.exists():
-        raise FileExistsError(f"{ckpt_path}: run folder already holds a checkpoint; pass "
-                              f"--resume to continue it or choose another --out")
+    def __init__(self, cfg: Config, out_dir, resume: bool, signals: StopSignals,
+                 evaluate_fn=None):
+        self.cfg, self.tcfg, self.signals = cfg, cfg.train, signals
+        self.out_dir = Path(out_dir)
+        self.ckpt_path = self.out_dir / "checkpoint"
+        self.evaluate_fn = evaluate_fn or evaluate_model
+        self.dist = self._set_up_process()
+        state = self._checkpoint_to_resume(resume)
+        self._build()
+        self.step, self.epoch, self.skip, self.train_time, self.last = 0, 0, 0, 0.0, {}
+        if state is not None:
+            self._restore(state)
+        else:
+            self._start()
+        self.net = self.model
+        if self.dist.enabled:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, find_unused_parameters=True,
+                device_ids=[self.dist.local_rank] if self.dist.device.type == "cuda" else None)
 
-    model, criterion = build_model_and_criterion(cfg)
-    model.to(dist.device)
-    criterion.to(dist.device) if hasattr(criterion, "to") else None
-    optimizer = build_optimizer(model, tcfg)
+    # -- build ---------------------------------------------------------------------------------
+    def _set_up_process(self) -> Dist:
+        tcfg = self.tcfg
+        dist = setup_distributed(tcfg.device)
+        set_determinism(tcfg.deterministic, tcfg.num_threads)
+        keep_freed_memory()
+        seed_everything(tcfg.seed + dist.rank)
+        self.signals.rank = dist.rank
+        if dist.main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        dist.barrier()
+        self.log = JsonlLog(self.out_dir / "log.jsonl", dist.main)
+        return dist
 
-    dataset = build_dataset(cfg, cfg.data.train_split, train=True, seed=tcfg.seed)
-    sampler = DistributedSampler(dataset, num_replicas=dist.world, rank=dist.rank,
-                                 shuffle=True, seed=tcfg.seed, drop_last=False)
-    per_epoch = len(sampler) // tcfg.batch_size
-    drop_last = per_epoch > 0
-    per_epoch = max(1, per_epoch)
-    total = tcfg.max_steps if tcfg.max_steps > 0 else tcfg.epochs * per_epoch
-    scheduler = build_scheduler(optimizer, tcfg, total)
+    def _checkpoint_to_resume(self, resume: bool):
+        if resume:
+            state = load_checkpoint(self.ckpt_path)
+            check_resume_config(state, self.cfg.to_dict())
+            return state
+        if self.dist.main and self.ckpt_path.exists():
+            raise FileExistsError(f"{self.ckpt_path}: run folder already holds a checkpoint; "
+                                  f"pass --resume to continue it or choose another --out")
+        return None
 
-    step, epoch, skip, train_time = 0, 0, 0, 0.0
-    if state is not None:
-        load_model_state(model, state)
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        step, epoch = int(state["step"]), int(state["epoch"])
-        skip, train_time = int(state["batch_in_epoch"]), float(state["train_time_s"])
-        signals.step = signals.saved_step = step
+    def _build(self) -> None:
+        """Model and criterion (t2s.models.build), optimiser, data order and schedule."""
+        tcfg, dist = self.tcfg, self.dist
+        self.model, self.criterion, _ = build(self.cfg)
+        self.model.to(dist.device)
+        self.criterion.to(dist.device)
+        self.optimizer = build_optimizer(self.model, tcfg)
+        self.dataset = build_dataset(self.cfg, self.cfg.data.train_split, train=True,
+                                     seed=tcfg.seed)
+        self.sampler = DistributedSampler(self.dataset, num_replicas=dist.world,
+                                          rank=dist.rank, shuffle=True, seed=tcfg.seed,
+                                          drop_last=False)
+        per_epoch = len(self.sampler) // tcfg.batch_size
+        self.drop_last, self.per_epoch = per_epoch > 0, max(1, per_epoch)
+        self.total = tcfg.max_steps if tcfg.max_steps > 0 else tcfg.epochs * self.per_epoch
+        self.scheduler = build_scheduler(self.optimizer, tcfg, self.total)
+        self.loader_gen = torch.Generator()
+        self.loader_gen.manual_seed(tcfg.seed)
+
+    def _restore(self, state: dict) -> None:
+        """Weights, optimiser, schedule, position and the RNGs of this rank from a checkpoint."""
+        load_model_state(self.model, state)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step, self.epoch = int(state["step"]), int(state["epoch"])
+        self.skip, self.train_time = int(state["batch_in_epoch"]), float(state["train_time_s"])
+        self.signals.step = self.signals.saved_step = self.step
         ranks = state["rng"].get("ranks") if isinstance(state["rng"], dict) else None
-        if ranks is not None and len(ranks) == dist.world:
-            set_rng_state(ranks[dist.rank])
+        if ranks is not None and len(ranks) == self.dist.world:
+            set_rng_state(ranks[self.dist.rank])
         else:
             set_rng_state(state["rng"]["ranks"][0] if ranks else state["rng"])
-        log.truncate_after(step)
-        log.write(event="resume", step=step, epoch=epoch, batch_in_epoch=skip)
-    else:
-        if dist.main:
-            cfg.save(out_dir / "config.yaml")
-        log.write(event="start", step=0, world=dist.world, device=str(dist.device),
-                  total_steps=total, steps_per_epoch=per_epoch,
-                  parameters=sum(p.numel() for p in model.parameters()),
-                  trainable=sum(p.numel() for p in model.parameters() if p.requires_grad))
+        self.log.truncate_after(self.step)
+        self.log.write(event="resume", step=self.step, epoch=self.epoch,
+                       batch_in_epoch=self.skip)
 
-    net = model
-    if dist.enabled:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None,
-            find_unused_parameters=True)
+    def _start(self) -> None:
+        if self.dist.main:
+            self.cfg.save(self.out_dir / "config.yaml")
+        params = list(self.model.parameters())
+        self.log.write(event="start", step=0, world=self.dist.world,
+                       device=str(self.dist.device), total_steps=self.total,
+                       steps_per_epoch=self.per_epoch, parameters=sum(p.numel() for p in params),
+                       trainable=sum(p.numel() for p in params if p.requires_grad))
 
-    if evaluate_fn is None:
-        from .infer import evaluate_model as evaluate_fn  # noqa: N813
-
-    @signals.protected()  # a Ctrl-C waits until the checkpoint is written
-    def checkpoint(step, epoch, batch_in_epoch):
-        sync_buffers(model, dist)
-        rngs = rng_state()
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self, progress: bool = True) -> dict:
+        """Train to the end (or a stop signal), checkpoint, evaluate; the summary."""
+        tcfg, dist = self.tcfg, self.dist
+        bar = None
+        if progress and dist.main:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=self.total, initial=self.step, desc="train", dynamic_ncols=True)
+            self.signals.on_exit(bar.close)
+        set_train_mode(self.model, tcfg.norm_eval)
+        every = tcfg.eval_every_s
+        self.next_eval_s = (math.floor(self.train_time / every) + 1) * every if every else math.inf
+        stop = self.out_of_steps_or_time()
+        self.signals.mode = "step"  # from here a signal stops after the step in progress
+        while not stop:
+            stop = self.train_one_epoch(bar)
+        if bar is not None:
+            bar.close()
+        self.save_checkpoint(self.step, self.epoch, self.skip)
+        if tcfg.eval_at_end and not self.signals.requested(dist):
+            self.evaluate()
+        if self.signals.requested(dist):
+            raise self.signals.interrupted()
+        summary = {"step": self.step, "epoch": self.epoch,
+                   "train_time_s": round(self.train_time, 3), "losses": self.last,
+                   "world": dist.world, "rank": dist.rank}
+        self.log.write(event="end", **summary)
         if dist.enabled:
-            gathered = [None] * dist.world
-            torch.distributed.all_gather_object(gathered, rngs)
-            rngs = {"ranks": gathered}
-        if dist.main:
-            save_checkpoint(ckpt_path, model=model, optimizer=optimizer, scheduler=scheduler,
-                            step=step, epoch=epoch, batch_in_epoch=batch_in_epoch,
-                            train_time_s=train_time,
-                            sampler={"seed": tcfg.seed, "epoch": epoch,
-                                     "skip_batches": batch_in_epoch},
-                            config=cfg.to_dict(), rng=rngs)
-            log.write(event="checkpoint", step=step, epoch=epoch, path=ckpt_path.name)
-        dist.barrier()
-        signals.saved_step = step
+            torch.distributed.barrier()
+        return summary
 
-    def periodic_eval(step):
-        if dist.main:
-            saved = torch.get_rng_state()
-            t0 = time.perf_counter()
-            try:
-                with signals.immediate():
-                    metrics = evaluate_fn(model, cfg, tcfg.eval_max_frames)
-            except _StopNow:  # Ctrl-C / SIGTERM: this evaluation is dropped, the run stops
-                metrics = None
-            torch.set_rng_state(saved)
-            if metrics is not None:
-                log.write(event="eval", step=step, train_time_s=round(train_time, 3),
-                          eval_s=round(time.perf_counter() - t0, 3), **metrics)
-            set_train_mode(model, tcfg.norm_eval)
-        dist.barrier()
+    def out_of_steps_or_time(self) -> bool:
+        budget = self.tcfg.time_budget_s
+        return self.step >= self.total or (budget > 0 and self.train_time >= budget)
 
-    bar = None
-    if progress and dist.main:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=total, initial=step, desc="train", dynamic_ncols=True)
-        signals.on_exit(bar.close)
-
-    loader_gen = torch.Generator()
-    loader_gen.manual_seed(tcfg.seed)
-    set_train_mode(model, tcfg.norm_eval)
-    budget = tcfg.time_budget_s
-    stop = step >= total or (budget > 0 and train_time >= budget)
-    last = {}
-    next_eval_s = (math.floor(train_time / tcfg.eval_every_s) + 1) * tcfg.eval_every_s \
-        if tcfg.eval_every_s else math.inf
-    signals.mode = "step"  # from here a signal stops after the step in progress
-    while not stop:
-        sampler.set_epoch(epoch)
-        dataset.set_epoch(epoch)
-        order = list(sampler)[skip * tcfg.batch_size:]
-        loader = DataLoader(dataset, batch_size=tcfg.batch_size, sampler=order,
-                            collate_fn=collate, drop_last=drop_last,
-                            num_workers=cfg.data.num_workers, generator=loader_gen,
-                            worker_init_fn=_ignore_stop_signals)
-        batch_in_epoch = skip
+    def train_one_epoch(self, bar=None) -> bool:
+        """The rest of epoch ``epoch`` (from batch ``skip``), or until the run stops; moves
+        the position on and says whether the run stops."""
+        tcfg, batch_in_epoch = self.tcfg, self.skip
         t_data = time.perf_counter()
-        for batch in loader:
-            t0 = time.perf_counter()
-            data_s = t0 - t_data
-            batch = to_device(batch, dist.device)
-            outputs = net(batch)
-            losses = compute_losses(criterion, outputs, batch["targets"],
-                                    global_num_targets(batch["targets"], dist),
-                                    tcfg.heatmap_weight)
-            optimizer.zero_grad(set_to_none=True)
-            losses["total"].backward()
-            grad_norm = (torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
-                         if tcfg.grad_clip > 0 else torch.tensor(float("nan")))
-            optimizer.step()
-            lr = optimizer.param_groups[0]["lr"]
-            scheduler.step()
-            step += 1
-            signals.step = step
+        for batch in self._loader():
+            data_s = time.perf_counter() - t_data
+            losses, grad_norm, lr, step_s = self.train_step(batch)
             batch_in_epoch += 1
-            step_s = time.perf_counter() - t0
-            train_time += step_s + data_s
-            done_epoch = batch_in_epoch >= per_epoch
-            last = _loss_items(losses)
-            if dist.enabled:
-                last = {k: dist.mean(v) for k, v in last.items()}
-            if dist.main and (step % max(1, tcfg.log_every) == 0 or step == 1 or step == total):
-                log.write(event="train", step=step, epoch=epoch, lr=lr,
-                          grad_norm=float(grad_norm), step_s=round(step_s, 4),
-                          data_s=round(data_s, 4), train_time_s=round(train_time, 3), **last)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{last.get('total', float('nan')):.3f}", ep=epoch)
-            out_of_time = budget > 0 and train_time >= budget
-            stop = step >= total or out_of_time
-            if stop:
-                break
-            if tcfg.ckpt_every and step % tcfg.ckpt_every == 0:
-                checkpoint(step, epoch + done_epoch, 0 if done_epoch else batch_in_epoch)
-            if (tcfg.eval_every and step % tcfg.eval_every == 0) or \
-                    (tcfg.eval_every_s and train_time >= next_eval_s):
-                periodic_eval(step)
-                while tcfg.eval_every_s and next_eval_s <= train_time:
-                    next_eval_s += tcfg.eval_every_s
-            if signals.requested(dist):  # Ctrl-C / SIGTERM: save this step below, then raise
-                stop = True
-                break
+            self.train_time += step_s + data_s
+            done_epoch = batch_in_epoch >= self.per_epoch
+            self.log_step(losses, grad_norm, lr, step_s, data_s, bar)
+            if self.out_of_steps_or_time():
+                return self._end_epoch(batch_in_epoch, stop=True)
+            if tcfg.ckpt_every and self.step % tcfg.ckpt_every == 0:
+                self.save_checkpoint(self.step, self.epoch + done_epoch,
+                                     0 if done_epoch else batch_in_epoch)
+            if (tcfg.eval_every and self.step % tcfg.eval_every == 0) or \
+                    (tcfg.eval_every_s and self.train_time >= self.next_eval_s):
+                self.evaluate()
+                while tcfg.eval_every_s and self.next_eval_s <= self.train_time:
+                    self.next_eval_s += tcfg.eval_every_s
+            if self.signals.requested(self.dist):  # Ctrl-C / SIGTERM: saved by run, then raised
+                return self._end_epoch(batch_in_epoch, stop=True)
             if done_epoch:
                 break
             t_data = time.perf_counter()
-        done_epoch = batch_in_epoch >= per_epoch
-        if done_epoch:
-            epoch, skip = epoch + 1, 0
-        else:
-            skip = batch_in_epoch
-        if tcfg.max_steps <= 0 and epoch >= tcfg.epochs:
-            stop = True
-    if bar is not None:
-        bar.close()
+        return self._end_epoch(batch_in_epoch, stop=False)
 
-    checkpoint(step, epoch, skip)
-    if tcfg.eval_at_end and not signals.requested(dist):
-        periodic_eval(step)
-    if signals.requested(dist):
-        raise signals.interrupted()
-    summary = {"step": step, "epoch": epoch, "train_time_s": round(train_time, 3),
-               "losses": last, "world": dist.world, "rank": dist.rank}
-    log.write(event="end", **summary)
-    if dist.enabled:
-        torch.distributed.barrier()
-    if keep_model:
-        summary["model"] = model
-    return summary
+    def _loader(self) -> DataLoader:
+        """The batches of epoch ``epoch`` after the first ``skip`` (never loaded), in the order
+        of ``DistributedSampler(seed).set_epoch(epoch)``."""
+        bs = self.tcfg.batch_size
+        self.sampler.set_epoch(self.epoch)
+        self.dataset.set_epoch(self.epoch)
+        order = list(self.sampler)[self.skip * bs:]
+        return DataLoader(self.dataset, batch_size=bs, sampler=order, collate_fn=collate,
+                          drop_last=self.drop_last, num_workers=self.cfg.data.num_workers,
+                          generator=self.loader_gen, worker_init_fn=_ignore_stop_signals)
+
+    def _end_epoch(self, batch_in_epoch: int, stop: bool) -> bool:
+        if batch_in_epoch >= self.per_epoch:
+            self.epoch, self.skip = self.epoch + 1, 0
+        else:
+            self.skip = batch_in_epoch
+        return stop or (self.tcfg.max_steps <= 0 and self.epoch >= self.tcfg.epochs)
+
+    def train_step(self, batch: dict):
+        """One optimisation step: forward, criterion (Eq. 25-27, boxes counted over every
+        process), backward, clipping, AdamW, schedule -> (losses, grad norm, lr, seconds)."""
+        t0 = time.perf_counter()
+        batch = to_device(batch, self.dist.device)
+        outputs = self.net(batch)
+        losses = self.criterion(outputs, batch["targets"],
+                                num_targets=global_num_targets(batch["targets"], self.dist))
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        clip = self.tcfg.grad_clip
+        grad_norm = (torch.nn.utils.clip_grad_norm_(self.model.parameters(), clip)
+                     if clip > 0 else torch.tensor(float("nan")))
+        self.optimizer.step()
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.scheduler.step()
+        self.step += 1
+        self.signals.step = self.step
+        return losses, grad_norm, lr, time.perf_counter() - t0
+
+    # -- logging, checkpoints, evaluation ------------------------------------------------------
+    def log_step(self, losses: dict, grad_norm, lr: float, step_s: float, data_s: float,
+                 bar=None) -> None:
+        """The step's losses (averaged over processes) to the log and the progress bar."""
+        last = _loss_items(losses)
+        if self.dist.enabled:
+            last = {k: self.dist.mean(v) for k, v in last.items()}
+        self.last, step = last, self.step
+        if self.dist.main and (step % max(1, self.tcfg.log_every) == 0 or step == 1
+                               or step == self.total):
+            self.log.write(event="train", step=step, epoch=self.epoch, lr=lr,
+                           grad_norm=float(grad_norm), step_s=round(step_s, 4),
+                           data_s=round(data_s, 4), train_time_s=round(self.train_time, 3),
+                           **last)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{last.get('total', float('nan')):.3f}", ep=self.epoch)
+
+    def save_checkpoint(self, step: int, epoch: int, batch_in_epoch: int) -> None:
+        """Every rank's RNGs gathered, rank 0 writes the checkpoint (atomically); a Ctrl-C
+        waits until it is written."""
+        dist = self.dist
+        with self.signals.protected():
+            sync_buffers(self.model, dist)
+            rngs = rng_state()
+            if dist.enabled:
+                gathered = [None] * dist.world
+                torch.distributed.all_gather_object(gathered, rngs)
+                rngs = {"ranks": gathered}
+            if dist.main:
+                save_checkpoint(self.ckpt_path, model=self.model, optimizer=self.optimizer,
+                                scheduler=self.scheduler, step=step, epoch=epoch,
+                                batch_in_epoch=batch_in_epoch, train_time_s=self.train_time,
+                                sampler={"seed": self.tcfg.seed, "epoch": epoch,
+                                         "skip_batches": batch_in_epoch},
+                                config=self.cfg.to_dict(), rng=rngs)
+                self.log.write(event="checkpoint", step=step, epoch=epoch,
+                               path=self.ckpt_path.name)
+            dist.barrier()
+            self.signals.saved_step = step
+
+    def evaluate(self) -> None:
+        """Rank 0 evaluates (``evaluate_fn``) and logs the metrics, the torch RNG untouched; a
+        Ctrl-C drops the evaluation (the run then stops)."""
+        if self.dist.main:
+            saved = torch.get_rng_state()
+            t0 = time.perf_counter()
+            try:
+                with self.signals.immediate():
+                    metrics = self.evaluate_fn(self.model, self.cfg, self.tcfg.eval_max_frames)
+            except _StopNow:
+                metrics = None
+            torch.set_rng_state(saved)
+            if metrics is not None:
+                self.log.write(event="eval", step=self.step, train_time_s=round(self.train_time, 3),
+                               eval_s=round(time.perf_counter() - t0, 3), **metrics)
+            set_train_mode(self.model, self.tcfg.norm_eval)
+        self.dist.barrier()
