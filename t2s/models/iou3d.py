@@ -15,7 +15,7 @@ Method (3D = BEV area x height overlap):
    detached values, the points themselves keep their gradient), invalid slots and duplicates
    are filled with the first point (zero-area steps) and the shoelace formula gives the area.
 3. Height overlap ``max(0, min(top) - max(bottom))``; ``IoU = I / (Va + Vb - I)``.
-4. GIoU (the 3D version of the paper's Eq. 19/20 GIoU term) ``= IoU - (C - U) / C`` with ``C``
+4. GIoU (the 3D version of the paper's Eq. 24/25 GIoU term) ``= IoU - (C - U) / C`` with ``C``
    the enclosing volume = area of the *smallest enclosing BEV rectangle* of the 8 corners x
    the enclosing height.  The smallest enclosing rectangle has a side on an edge of the
    convex hull; a hull edge is an edge of one box or joins a corner of each box, so the
