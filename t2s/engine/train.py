@@ -1,6 +1,14 @@
 """Training loop: AdamW + clipping + schedule, JSONL log, periodic evaluation, atomic
 checkpoints, exact resume, and torch.distributed (DDP) when launched by ``torchrun``.
 
+The loop
+    :func:`train` runs a :class:`Trainer` in named steps: build (``t2s.models.build``: model
+    and criterion; optimiser, data order, schedule), start or resume, then
+    :meth:`Trainer.train_one_epoch` until the steps, epochs or time budget run out
+    (:meth:`~Trainer.train_step` a batch, :meth:`~Trainer.log_step`,
+    :meth:`~Trainer.save_checkpoint` every ``ckpt_every`` steps, :meth:`~Trainer.evaluate`
+    every ``eval_every`` steps / ``eval_every_s`` seconds), a last checkpoint and evaluation.
+
 Exact resume
     The data order of epoch ``e`` is ``DistributedSampler(seed=train.seed).set_epoch(e)``
     (also with one process: ``num_replicas=1``), augmentation draws come from
@@ -50,10 +58,10 @@ from ..config import Config
 from ..data.dataset import build_dataset, collate
 from ..io import atomic_write_text
 from ..models import build
+from .checkpoint import (check_resume_config, load_checkpoint, load_model_state, rng_state,
+                         save_checkpoint, set_rng_state)
 from .device import to_device
 from .infer import evaluate_model
-from .checkpoint import (check_resume_config, load_checkpoint, load_model_state,
-                         rng_state, save_checkpoint, set_rng_state, unwrap)
 
 
 # -- distributed set-up -----------------------------------------------------------------------------
