@@ -599,11 +599,17 @@ def _mark_interrupted(out: Path, todo: list, signum: int, since: str) -> list:
     return names
 
 
+#: the training summary's entries (``metrics.json``'s ``train``) collected as columns
+TRAIN_COLUMNS = ("step", "epoch", "train_time_s")
+
+
 def collect(out, runs: list[Run] | None = None) -> dict:
     """Gather every run folder of a sweep into ``results.{csv,md,json}``.
 
     Rows: ``run``, ``status``, the parameters, ``duration_s``, the flattened metrics
-    (``metrics.json``'s ``metrics`` dict) and ``error``. Returns {"columns", "rows", "table"}.
+    (``metrics.json``'s ``metrics`` dict), ``train.step`` / ``train.epoch`` /
+    ``train.train_time_s`` (its ``train`` summary, when written) and ``error``. Returns
+    {"columns", "rows", "table", "params" (the parameter names, for t2s.eval.compare)}.
     """
     out = Path(out)
     meta = _read_json(out / "sweep.json") or {}
@@ -619,6 +625,8 @@ def collect(out, runs: list[Run] | None = None) -> dict:
         row = {"run": r.name, "status": st.get("status", "missing"), **r.params,
                "duration_s": st.get("duration_s")}
         row.update(flatten_dict(m.get("metrics", {})))
+        train = m.get("train") if isinstance(m.get("train"), dict) else {}
+        row.update({f"train.{k}": train[k] for k in TRAIN_COLUMNS if k in train})
         err = st.get("error")
         row["error"] = f"{err['ename']}: {err['evalue']}" if err else ""
         rows.append(row)
@@ -636,7 +644,7 @@ def collect(out, runs: list[Run] | None = None) -> dict:
     atomic_write_text(out / "results.csv", buf.getvalue())
     atomic_write_text(out / "results.md", markdown_table(columns, rows))
     doc = {"table": meta.get("table"), "notebook": meta.get("notebook"), "columns": columns,
-           "rows": rows}
+           "rows": rows, "params": list(dict.fromkeys(k for r in runs for k in r.params))}
     atomic_write_json(out / "results.json", doc)
     return doc
 

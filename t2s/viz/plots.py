@@ -437,3 +437,55 @@ def plot_dropout(head, body) -> "Figure":
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+VERDICT_COLORS = {"separated (+)": "#55a868", "separated (-)": "#c44e52"}
+
+
+def plot_paired_differences(pairs, title: str | None = None) -> "Figure":
+    """Forest plot of paired differences (``t2s.eval.compare.paired_table`` rows): one panel
+    per metric, one row per ``arm - baseline`` pair, the 95 % interval as a bar (green / red
+    when it excludes 0 above / below, grey otherwise), the mean as a dot, 0 marked by a
+    vertical line; a pair without an interval (one common seed) is a hollow dot."""
+    pairs = list(pairs)
+    metrics = list(dict.fromkeys(p["metric"] for p in pairs))
+    labels = list(dict.fromkeys(p["pair"] for p in pairs))
+    if not pairs:
+        fig, ax = subplots(figsize=(5.0, 1.6))
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_yticks([])
+        ax.set_title(title or "Paired differences (no pairs: one arm, or no common seed)")
+        fig.tight_layout()
+        return fig
+    n_of = {}
+    for p in pairs:
+        n_of.setdefault(p["pair"], p["n"])
+    fig, axes = subplots(1, len(metrics), figsize=(1.4 + 3.2 * len(metrics),
+                                                   1.1 + 0.45 * len(labels)),
+                         sharey=True, squeeze=False)
+    for ax, metric in zip(axes[0], metrics):
+        xs = [0.0]
+        for p in (p for p in pairs if p["metric"] == metric):
+            y = labels.index(p["pair"])
+            color = VERDICT_COLORS.get(p.get("verdict"), "#8c8c8c")
+            xs.append(p["mean"])
+            if p.get("ci95") is not None:
+                lo, hi = p["ci95"]
+                xs += [lo, hi]
+                ax.barh(y, hi - lo, left=lo, height=0.5, color=color, alpha=0.55)
+                ax.plot([lo, hi], [y, y], "|", color=color, ms=12)
+                ax.plot([p["mean"]], [y], "o", color="k", ms=4)
+            else:
+                ax.plot([p["mean"]], [y], "o", mfc="white", color="k", ms=5)
+                ax.annotate(" no interval", (p["mean"], y), fontsize=7, va="center")
+        lo, hi = min(xs), max(xs)
+        pad = 0.12 * (hi - lo) if hi > lo else 1.0
+        ax.set_xlim(lo - pad, hi + pad)
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_xlabel(f"{metric}: arm - baseline")
+    ax0 = axes[0][0]
+    ax0.set_yticks(range(len(labels)), [f"{k}  (n={n_of[k]})" for k in labels], fontsize=8)
+    ax0.set_ylim(len(labels) - 0.5, -0.5)   # the first pair at the top
+    fig.suptitle(title or "Paired differences over seeds, 95 % t-intervals", fontsize=10)
+    fig.tight_layout()
+    return fig
