@@ -29,6 +29,13 @@ parameter raise :class:`SweepError`, one line naming the file.
 Parallel runs (``jobs > 1``) each get their own process and kernel. Kernel start-up is
 serialised with a file lock held until the new kernel has bound its ports, so two kernels
 never pick the same ZMQ port; a kernel that still fails to start is retried.
+
+Threads: ``threads`` is each run's torch thread count (given to the notebook's ``threads``
+parameter unless the grid sets that itself, and as ``OMP_NUM_THREADS``).  The command's
+default is :func:`default_concurrency`: one thread per run and as many runs at once as there
+are cores (at most 8), because small models use a second thread poorly -- on 2 cores two
+``lite`` runs of one thread each make more steps in total than one run of two threads
+(measured by ``benchmarks/train_speed.py --concurrency 1x2,2x1``, benchmarks/RESULTS.md).
 """
 from __future__ import annotations
 
@@ -478,10 +485,41 @@ def _now() -> str:
 # --------------------------------------------------------------------------------------
 # The sweep
 # --------------------------------------------------------------------------------------
+def default_concurrency() -> tuple[int, int]:
+    """(runs at once, threads per run) of ``python -m t2s sweep`` on this machine: one thread
+    per run, one run per usable core, at most 8 runs (memory), the rest of the cores shared
+    out as threads."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    jobs = max(1, min(cores, 8))
+    return jobs, max(1, cores // jobs)
+
+
+@contextlib.contextmanager
+def _omp_threads(threads: int | None):
+    """``OMP_NUM_THREADS`` of the kernels started inside (None: left as it is)."""
+    old = os.environ.get("OMP_NUM_THREADS")
+    if threads is not None:
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+    try:
+        yield
+    finally:
+        if threads is not None:
+            if old is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = old
+
+
 def run_sweep(notebook, grid, out, jobs: int = 1, kernel_name: str | None = None,
-              timeout: float | None = None, log=print) -> dict:
+              timeout: float | None = None, log=print, threads: int | None = None) -> dict:
     """Run every parameter set of ``grid`` (a path or :class:`Grid`) into folder ``out``.
 
+    ``threads``: torch threads of every run (the notebook's ``threads`` parameter where it
+    declares one and the grid leaves it unset; ``OMP_NUM_THREADS`` of the kernels); None
+    keeps the notebook's own default.
     Returns the collected results (see :func:`collect`). ``log`` gets one line per run.
     SIGINT / SIGTERM mark the runs in progress ``interrupted`` and raise
     :class:`SweepInterrupted` (after rebuilding the results).
@@ -490,6 +528,15 @@ def run_sweep(notebook, grid, out, jobs: int = 1, kernel_name: str | None = None
     grid = grid if isinstance(grid, Grid) else load_grid(grid)
     declared = notebook_parameters(notebook)
     runs = grid.expand({k: d["default"] for k, d in declared.items() if k != "out_dir"})
+    if threads is not None:
+        threads = int(threads)
+        if threads < 1:
+            raise SweepError(f"threads per run must be >= 1, got {threads}")
+        set_by_grid = "threads" in grid.base or "threads" in grid.grid or \
+            any("threads" in r for r in grid.runs)
+        if "threads" in declared and not set_by_grid:
+            for r in runs:
+                r.params["threads"] = threads
     check_runs(runs, notebook, grid.source)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -515,7 +562,7 @@ def run_sweep(notebook, grid, out, jobs: int = 1, kernel_name: str | None = None
             todo.append(r)
     busy = f", {len(elsewhere)} running elsewhere" if elsewhere else ""
     log(f"[sweep] {len(runs)} runs, {len(runs) - len(todo) - len(elsewhere)} finished{busy}, "
-        f"{len(todo)} to run, jobs={jobs}")
+        f"{len(todo)} to run, jobs={jobs}" + (f", threads={threads}" if threads else ""))
     lock = str((out / ".kernel-start.lock").resolve())
     done, started = 0, _now()
 
@@ -527,7 +574,7 @@ def run_sweep(notebook, grid, out, jobs: int = 1, kernel_name: str | None = None
             msg += f": {st['error']['ename']}: {str(st['error']['evalue'])[:200]}"
         log(f"[sweep] {done}/{len(todo)} {r.name} {msg} ({st.get('duration_s', 0):.1f} s)")
 
-    with _Interrupts():
+    with _Interrupts(), _omp_threads(threads):
         try:
             if jobs <= 1 or len(todo) <= 1:
                 for r in todo:

@@ -64,7 +64,7 @@ def _start_sweep(nb, grid, out, *extra):
 def test_sweep_sigint_marks_the_run_interrupted_and_resume_reruns_it(tmp_path):
     nb, grid, gate = _gate_sweep(tmp_path)
     out = tmp_path / "runs"
-    proc = _start_sweep(nb, grid, out)
+    proc = _start_sweep(nb, grid, out, "--jobs", "1")   # one run at a time (default: one per core)
     wait_for(lambda: (out / "x=1" / "started").exists(), proc, "the first run")
     proc.send_signal(signal.SIGINT)
     stdout, err = proc.communicate(timeout=120)
