@@ -24,6 +24,7 @@ from pathlib import Path
 import yaml
 
 from .io import atomic_write_text
+from .sensors import MODALITIES
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 PAPER_POINT_RANGE = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
@@ -103,7 +104,7 @@ class EvalConfig:
 
 
 def _model_config_class():
-    from .models.config import ModelConfig  # owned by the model package
+    from .models.config import ModelConfig  # lazy: the model package (torch) loads on use
     return ModelConfig
 
 
@@ -112,7 +113,7 @@ def _default_model():
 
 
 def _default_loss():
-    from .models.config import LossConfig  # owned by the model package
+    from .models.config import LossConfig  # lazy: the model package (torch) loads on use
     return LossConfig()
 
 
@@ -169,7 +170,6 @@ class Config:
         if self.train.scheduler not in ("cosine", "step", "constant"):
             raise ConfigError(f"{source}: train.scheduler must be cosine, step or constant, "
                               f"got {self.train.scheduler!r}")
-        from .sensors import MODALITIES
         bad = [d for d in self.eval.drops if d not in MODALITIES]
         if bad:
             raise ConfigError(f"{source}: eval.drops {bad} are not among {list(MODALITIES)}")

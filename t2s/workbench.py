@@ -13,9 +13,17 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import config_from_dict, load_config
+from .data.dataset import collate, make_sample
 from .data.synth.writer import SynthSpec, spec_params, version_problem, write_root
 from .data.vod import with_prompt  # noqa: F401  (notebooks call wb.with_prompt)
-from .notebook_params import resolve
+from .engine.checkpoint import CheckpointError, load_checkpoint, load_model_state
+from .engine.infer import evaluate_checkpoint
+from .engine.train import train
+from .models.postprocess import build_postprocessor
+from .models.tsformer import build_model
+from .notebook_params import resolve, slug
+from .sensors import parse_sensors
 
 
 # --------------------------------------------------------------------------------------
@@ -91,9 +99,6 @@ def data_root(path, synthetic_frames: int = 0, seed: int = 0, image_scale: float
 # --------------------------------------------------------------------------------------
 def load_run(checkpoint, device: str = "cpu"):
     """(model in eval mode, Config) from a checkpoint file or a run folder."""
-    from .config import config_from_dict
-    from .engine.checkpoint import load_checkpoint, load_model_state
-    from .models.tsformer import build_model
     state = load_checkpoint(resolve(checkpoint), map_location=device)
     cfg = config_from_dict(state["config"], source=state.get("path", str(checkpoint)))
     model = build_model(cfg.model)
@@ -104,7 +109,6 @@ def load_run(checkpoint, device: str = "cpu"):
 
 def frame_batch(frame, cfg) -> dict:
     """A one-frame batch for the model of ``cfg`` (no flip; range filter as in evaluation)."""
-    from .data.dataset import collate, make_sample
     sample = make_sample(frame, cfg.model.modalities, cfg.model.point_range,
                          image_scale=cfg.data.image_scale, flip=False,
                          range_filter=cfg.data.range_filter,
@@ -118,7 +122,6 @@ def predict(model, cfg, batch, drop=()) -> tuple[dict, list]:
     inference."""
     import torch
 
-    from .models.postprocess import build_postprocessor
     with torch.no_grad():
         out = model(batch, drop=tuple(drop))
     return out, build_postprocessor(cfg)(out, batch["prompts"])
@@ -161,7 +164,6 @@ def predictors(checkpoints: dict, device: str = "cpu") -> dict:
 
 def drop_for(sensors: str, model_modalities) -> tuple:
     """Modalities to drop so the model sees only ``sensors`` (a t2s.sensors string)."""
-    from .sensors import parse_sensors
     want = set(parse_sensors(sensors)[0])
     keep = want & set(model_modalities)
     if not keep:
@@ -205,7 +207,6 @@ def train_config(preset: str, data_root, overrides=(), threads: int = 0, **knobs
     ``time_budget_s``, ``seed``; empty strings / None keep the preset's value. ``overrides``:
     extra dotted ``key=value`` items (applied last).
     """
-    from .config import load_config
     train_keys = {"epochs": "train.epochs", "max_steps": "train.max_steps",
                   "time_budget_s": "train.time_budget_s", "seed": "train.seed"}
     items = [f"data.root={resolve(data_root)}"]
@@ -226,7 +227,6 @@ def train_config(preset: str, data_root, overrides=(), threads: int = 0, **knobs
 def train_run(cfg, run_dir, progress: bool = True) -> dict:
     """Train ``cfg`` into ``run_dir``; a run folder that already holds a checkpoint of the
     same config is resumed (finished runs return at once)."""
-    from .engine.train import train
     run_dir = Path(run_dir)
     return train(cfg, run_dir, resume=(run_dir / "checkpoint").exists(), progress=progress)
 
@@ -267,8 +267,6 @@ def evaluate_run(run_dir, split: str = "val", max_frames: int = 0, dropout: bool
                  progress: bool = False) -> tuple[dict, dict]:
     """(engine report, metrics) of a run folder's checkpoint on ``split``; the report files
     go to ``run_dir/eval``. ``dropout``: also evaluate with each sensor removed."""
-    from .engine.infer import evaluate_checkpoint
-    from .engine.checkpoint import load_checkpoint
     run_dir = Path(run_dir)
     report = evaluate_checkpoint(run_dir, split=split, drop_each=dropout,
                                  out_dir=run_dir / "eval", max_frames=max_frames,
@@ -297,13 +295,11 @@ def cached_tiny_model(root, sampler: str = "lrps", steps: int = 8, sensors: str 
                       cache="runs/cache", progress: bool = False) -> Path:
     """A small TSFormer trained for ``steps`` steps on ``root`` (tiny preset), kept in
     ``cache`` so notebooks that only *look at* a model share one (trained on first use)."""
-    from .notebook_params import slug
     root = resolve(root)
     run = resolve(cache) / slug({"data": root.name, "sensors": sensors, "sampler": sampler,
                                  "steps": steps})
     cfg = train_config("tiny", root, threads=1, sensors=sensors, sampler=sampler,
                        max_steps=steps)
-    from .engine.checkpoint import CheckpointError
     try:
         train_run(cfg, run, progress=progress)
     except CheckpointError:       # cached with an older config (e.g. the preset changed)

@@ -110,7 +110,6 @@ def test_no_import_loop(graph):
     assert not cycles, "import loops:\n" + "\n".join(cycles)
 
 
-@pytest.mark.xfail(reason='84 in-function imports: moved with the config-to-parts clean-up', strict=True)
 def test_internal_imports_sit_at_the_top_unless_marked_lazy(graph):
     modules, edges = graph
     bad = []

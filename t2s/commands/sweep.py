@@ -9,6 +9,8 @@ from __future__ import annotations
 import shlex
 import sys
 
+from t2s import sweep
+
 
 def add_arguments(p) -> None:
     p.add_argument("notebook", help="notebook to run once per parameter set (must declare out_dir)")
@@ -42,8 +44,6 @@ def command_line(args) -> str:
 
 
 def run(args) -> int:
-    from t2s import sweep
-
     if args.jobs is not None and args.jobs < 1:
         raise sweep.SweepError(f"--jobs must be >= 1, got {args.jobs}")
     if args.threads is not None and args.threads < 1:

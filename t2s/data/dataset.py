@@ -34,9 +34,11 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-from ..errors import DataError
+from ..errors import DataError, DataWarning
 from ..sensors import parse_sensors
+from .flip import SIDE_PROMPT_MODES, flip_prompt
 from .kitti import VOD_CLASSES
+from .vod import VoDRoot
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -141,7 +143,7 @@ def small_scene_split(vod_root, split: str) -> str | None:
     """
     import json
 
-    from .synth.writer import SPLIT_FRACTIONS
+    from .synth.writer import SPLIT_FRACTIONS  # lazy: the generator, for synthetic roots
     meta = vod_root.root / "synth.json"
     share = dict(SPLIT_FRACTIONS).get(split)
     if share is None or not meta.is_file():
@@ -172,7 +174,6 @@ def warn_small_scene_split(vod_root, split: str) -> None:
     if msg:
         import warnings
 
-        from ..errors import DataWarning
         _small_split_warned.add(key)
         warnings.warn(msg, DataWarning, stacklevel=3)
 
@@ -192,9 +193,6 @@ class GroundingDataset(Dataset):
                  train: bool = False, flip_prob: float = 0.5, range_filter: bool = True,
                  max_lidar_points: int = 0, seed: int = 0, vod_root=None,
                  side_prompts: str = "rewrite"):
-        from .flip import SIDE_PROMPT_MODES
-        from .vod import VoDRoot
-
         if side_prompts not in SIDE_PROMPT_MODES:
             raise ValueError(f"data.flip_side_prompts must be one of "
                              f"{', '.join(SIDE_PROMPT_MODES)}, got {side_prompts!r}")
@@ -261,7 +259,6 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
     lidar2img = np.asarray(frame.calib_lidar.sensor_to_img, dtype=np.float64)
     sample = {"frame_id": str(frame.frame_id), "prompt": frame.prompt or "", "flipped": flip}
     if flip:
-        from .flip import flip_prompt
         mirrored = flip_prompt(sample["prompt"], getattr(frame, "meaning", None), side_prompts)
         flip = mirrored is not None
         sample.update(prompt=mirrored if flip else sample["prompt"], flipped=flip)

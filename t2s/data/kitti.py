@@ -34,6 +34,7 @@ RADAR_RECORD = 7   # x, y, z, RCS, v_r, v_r_compensated, time
 @dataclass
 class Labels:
     """Objects of one label file, as parallel arrays (N = number of objects)."""
+
     name: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))  # (N,) str
     truncated: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) VoD: moving flag
     occluded: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (N,)
