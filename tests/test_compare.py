@@ -93,6 +93,26 @@ def test_tables_over_arms_and_metrics():
     assert [p["pair"] for p in pairs] == ["A - B"]
 
 
+def test_text_tables():
+    arms = {"A": {**ARMS["A"], "train.step": [8.0, 8.0, 10.0]}, "B": ARMS["B"],
+            "D": {"seed": [0], "mAP": [1.0]}}
+    head, body = C.arm_table_text(arms, ["mAP"])
+    assert head == ["arm", "seeds (n)", "steps", "mAP: mean ± sd [95 % CI]"]
+    assert body[0] == ["A", "0, 1, 2 (3)", "8-10", "4.000 ± 1.000 [1.516, 6.484]"]
+    assert body[2] == ["D", "0 (1)", "-", "1.000 [no interval: 1 seed]"]
+    same = {"A": {"seed": [0, 1], "train.step": [8.0, 8.0], "m": [1.0, 2.0]}}
+    assert C.arm_table_text(same, ["m"])[1][0][2] == "8"
+    arms["D"]["gap"] = [float("nan")]
+    arms["A"]["gap"] = arms["B"]["gap"] = [1.0, 2.0, 3.0]
+    assert C.complete_metrics(arms, ["mAP", "gap", "train.step"]) == (["mAP"],
+                                                                       ["gap", "train.step"])
+    head, body = C.paired_table_text(C.paired_table(arms, "B", ["mAP"]))
+    assert head[-2:] == ["verdict", "note"]
+    assert body[0][:7] == ["A - B", "mAP", "0, 1 (2)", "2.500", "0.707", "[-3.853, 8.853]",
+                           "not separated"]
+    assert body[1][5:7] == ["no interval (1 seed)", "not separated"]
+
+
 def test_bad_input_has_clear_errors():
     with pytest.raises(ValueError, match=r"unknown baseline arm 'Z'; arms: A, B"):
         C.paired_difference(ARMS, "A", "Z", "mAP")
@@ -247,3 +267,12 @@ def test_plot_paired_differences_returns_a_figure_without_pyplot(monkeypatch):
     assert plt.get_fignums() == []
     empty = plots.plot_paired_differences([])
     assert isinstance(empty, Figure) and to_png(empty)[:4] == b"\x89PNG"
+
+
+def test_notebook_03s_default_sweep_has_two_arms_of_two_seeds():
+    """03_ablations runs sweeps/ci/smoke.yaml by default: its tables and figure of paired
+    differences need at least 2 arms with at least 2 seeds each."""
+    runs = sweep.load_grid(repo_root() / "sweeps" / "ci" / "smoke.yaml").expand()
+    rows = [{"run": r.name, "status": "ok", **r.params, "m": 1.0} for r in runs]
+    arms = C.group_runs(rows, sorted({k for r in runs for k in r.params}))
+    assert len(arms) >= 2 and all(len(a["seed"]) >= 2 for a in arms.values()), arms

@@ -1,6 +1,8 @@
-# The CI sweep run by notebooks/03_ablations.ipynb with its default parameters: two tiny runs
-# (sum fusion against SPMA), each also evaluated with every sensor removed, rendered as the
-# fusion table (Table 6 layout) and the dropout table. Checks the machinery, not the numbers.
+# The CI sweep run by notebooks/03_ablations.ipynb with its default parameters: four tiny runs
+# (sum fusion against SPMA, seeds 0 and 1), each also evaluated with every sensor removed,
+# rendered as the fusion table (Table 6 layout), the dropout table and the seed comparison
+# (each fusion an arm over its two seeds, SPMA - sum paired by seed). Checks the machinery,
+# not the numbers.
 table: fusions
 base:
   preset: tiny
@@ -11,3 +13,4 @@ base:
   dropout_eval: true
 grid:
   fusion: [sum, spma]
+  seed: [0, 1]

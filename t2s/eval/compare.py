@@ -177,6 +177,17 @@ def paired_table(arms: dict, baseline: str, metrics) -> list[dict]:
             if name != baseline and m in arms[name] and m in arms[baseline]]
 
 
+def complete_metrics(arms: dict, metrics) -> tuple[list, list]:
+    """``(kept, dropped)``: the metrics every arm has with a finite value for every seed, and
+    the others (missing in an arm, or a run without a value)."""
+    kept, dropped = [], []
+    for m in metrics:
+        ok = bool(arms) and all(m in a and all(_is_number(v) and math.isfinite(v) for v in a[m])
+                                for a in arms.values())
+        (kept if ok else dropped).append(m)
+    return kept, dropped
+
+
 def _known_metrics(arms: dict, metrics: list) -> None:
     if not arms:
         raise ValueError("no arms to compare (no finished runs)")
@@ -302,3 +313,49 @@ def format_interval(ci, digits: int = 3) -> str:
 
 def format_mean_sd(s: dict, digits: int = 3) -> str:
     return _f(s["mean"], digits) + ("" if s["sd"] is None else f" ± {_f(s['sd'], digits)}")
+
+
+#: columns of the per-arm table taken from the training summary / the run, when present
+STEP_COLUMNS = (("train.step", "steps", 0), ("train.train_time_s", "train time (s)", 1),
+                ("duration_s", "run time (s)", 1))
+
+
+def arm_table_text(arms: dict, metrics, digits: int = 3) -> tuple[list[str], list[list[str]]]:
+    """``(header, rows)`` of text: one row per arm with its seeds, the steps and wall time
+    where the arms record them (one value, or min-max over the seeds), and per metric
+    ``mean ± sd [95 % CI]``."""
+    metrics = list(metrics)
+    _known_metrics(arms, metrics)
+    extra = [(k, label, d) for k, label, d in STEP_COLUMNS
+             if any(k in a for a in arms.values())]
+    head = ["arm", "seeds (n)", *[label for _, label, _ in extra],
+            *[f"{m}: mean ± sd [95 % CI]" for m in metrics]]
+    body = []
+    for name, arm in arms.items():
+        row = [name, f"{', '.join(map(str, arm[SEED]))} ({len(arm[SEED])})"]
+        for k, _, d in extra:
+            vals = [v for v in arm.get(k, []) if math.isfinite(v)]
+            lo, hi = (f"{min(vals):.{d}f}", f"{max(vals):.{d}f}") if vals else ("-", "-")
+            row.append(lo if lo == hi else f"{lo}-{hi}")
+        for m in metrics:
+            if m not in arm:
+                row.append("-")
+                continue
+            s = describe_arm(arms, name, m)
+            ci = "[no interval: 1 seed]" if s["ci95"] is None else format_interval(s["ci95"],
+                                                                                 digits)
+            row.append(f"{format_mean_sd(s, digits)} {ci}")
+        body.append(row)
+    return head, body
+
+
+def paired_table_text(pairs, digits: int = 3) -> tuple[list[str], list[list[str]]]:
+    """``(header, rows)`` of text from :func:`paired_table`: the pair, the metric, the seeds
+    paired, the mean and sd of the differences, the 95 % interval, the verdict and the note
+    (seeds dropped, no interval)."""
+    head = ["pair", "metric", "seeds paired (n)", "mean difference", "sd", "95 % CI",
+            "verdict", "note"]
+    body = [[p["pair"], p["metric"], f"{', '.join(map(str, p['seeds']))} ({p['n']})",
+             _f(p["mean"], digits), _f(p["sd"], digits), format_interval(p["ci95"], digits),
+             p["verdict"], p["note"] or ""] for p in pairs]
+    return head, body

@@ -444,9 +444,9 @@ VERDICT_COLORS = {"separated (+)": "#55a868", "separated (-)": "#c44e52"}
 
 def plot_paired_differences(pairs, title: str | None = None) -> "Figure":
     """Forest plot of paired differences (``t2s.eval.compare.paired_table`` rows): one panel
-    per metric, one row per ``arm - baseline`` pair, the 95 % interval as a bar (green / red
-    when it excludes 0 above / below, grey otherwise), the mean as a dot, 0 marked by a
-    vertical line; a pair without an interval (one common seed) is a hollow dot."""
+    per metric (two a row), one row per ``arm - baseline`` pair, the 95 % interval as a bar
+    (green / red when it excludes 0 above / below, grey otherwise), the mean as a dot, 0
+    marked by a vertical line; a pair without an interval (one common seed) is a hollow dot."""
     pairs = list(pairs)
     metrics = list(dict.fromkeys(p["metric"] for p in pairs))
     labels = list(dict.fromkeys(p["pair"] for p in pairs))
@@ -460,10 +460,15 @@ def plot_paired_differences(pairs, title: str | None = None) -> "Figure":
     n_of = {}
     for p in pairs:
         n_of.setdefault(p["pair"], p["n"])
-    fig, axes = subplots(1, len(metrics), figsize=(1.4 + 3.2 * len(metrics),
-                                                   1.1 + 0.45 * len(labels)),
+    ncols = min(2, len(metrics))
+    nrows = -(-len(metrics) // ncols)
+    fig, axes = subplots(nrows, ncols, figsize=(2.2 + 3.6 * ncols,
+                                                (0.9 + 0.45 * len(labels)) * nrows + 0.3),
                          sharey=True, squeeze=False)
-    for ax, metric in zip(axes[0], metrics):
+    axes = list(axes.ravel())
+    for ax in axes[len(metrics):]:
+        fig.delaxes(ax)
+    for ax, metric in zip(axes, metrics):
         xs = [0.0]
         for p in (p for p in pairs if p["metric"] == metric):
             y = labels.index(p["pair"])
@@ -483,9 +488,11 @@ def plot_paired_differences(pairs, title: str | None = None) -> "Figure":
         ax.set_xlim(lo - pad, hi + pad)
         ax.axvline(0.0, color="k", lw=0.8)
         ax.set_xlabel(f"{metric}: arm - baseline")
-    ax0 = axes[0][0]
+    ax0 = axes[0]
     ax0.set_yticks(range(len(labels)), [f"{k}  (n={n_of[k]})" for k in labels], fontsize=8)
     ax0.set_ylim(len(labels) - 0.5, -0.5)   # the first pair at the top
+    for ax in axes[:len(metrics)]:
+        ax.tick_params(axis="y", labelsize=8)
     fig.suptitle(title or "Paired differences over seeds, 95 % t-intervals", fontsize=10)
     fig.tight_layout()
     return fig
