@@ -116,14 +116,6 @@ class Layout:
     cross_x: float | None = None      # centre of the side street (world x), if any
     cross_width: float = 0.0
 
-    def band_of(self, y):
-        """Band name of lateral positions y (N,) -> (N,) str ('building' beyond the facades)."""
-        y = np.asarray(y, dtype=np.float64)
-        out = np.full(y.shape, "building", dtype=object)
-        for name, lo, hi in self.bands:
-            out[(y >= lo) & (y < hi)] = name
-        return out
-
     def band_index(self, y):
         """Index into ``bands`` of lateral positions y (N,) -> (N,) int, -1 beyond the facades."""
         y = np.asarray(y, dtype=np.float64)
