@@ -213,14 +213,18 @@ def test_sparse_conv_equals_dense_conv_of_the_canvas():
         w = torch.randn(cout, cin, k, k, generator=g, dtype=torch.float64, requires_grad=True)
         bias = torch.randn(cout, generator=g, dtype=torch.float64, requires_grad=True)
         dense = F.conv2d(old_pillar_scatter(feats, coords, b, ny, nx), w, bias, stride, pad)
-        sparse = sparse_conv2d(feats, coords, b, ny, nx, w, bias, stride, pad)
-        assert sparse.shape == dense.shape
-        torch.testing.assert_close(sparse, dense, **F64)
         probe = torch.randn_like(dense)
-        gd = torch.autograd.grad((dense * probe).sum(), (feats, w, bias))
-        gs = torch.autograd.grad((sparse * probe).sum(), (feats, w, bias))
-        for x, y in zip(gs, gd):
-            torch.testing.assert_close(x, y, **F64)
+        gd = torch.autograd.grad((dense * probe).sum(), (feats, w, bias), retain_graph=True)
+        for channels_last in (True, False):
+            sparse = sparse_conv2d(feats, coords, b, ny, nx, w, bias, stride, pad,
+                                   channels_last=channels_last)
+            assert sparse.shape == dense.shape
+            assert sparse.is_contiguous(memory_format=torch.channels_last if channels_last
+                                        else torch.contiguous_format)
+            torch.testing.assert_close(sparse, dense, **F64)
+            gs = torch.autograd.grad((sparse * probe).sum(), (feats, w, bias))
+            for x, y in zip(gs, gd):
+                torch.testing.assert_close(x, y, **F64)
 
 
 def test_segment_max_equals_scatter_reduce_max():

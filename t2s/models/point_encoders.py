@@ -288,7 +288,7 @@ def _check_pillars(coords: torch.Tensor) -> None:
 
 def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny: int, nx: int,
                   weight: torch.Tensor, bias: torch.Tensor | None = None, stride: int = 1,
-                  padding: int | None = None) -> torch.Tensor:
+                  padding: int | None = None, channels_last: bool = True) -> torch.Tensor:
     """``conv2d(PillarScatter(feats, coords), weight, bias, stride, padding)`` without the canvas.
 
     ``feats (P, Cin)`` of the pillars at ``coords (P, 4) [b, 0, iy, ix]`` (distinct cells) on a
@@ -297,7 +297,10 @@ def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny
     in its window of ``weight[:, :, dy, dx] @ feats[p]``: that sum is formed by scattering each
     pillar's ``k * k`` products into the output (``index_add_``), which costs ``P * k * k``
     products instead of one per output cell and tap. Returns the dense ``(B, Cout, Ho, Wo)``
-    output (channels-last memory), equal to the dense convolution up to float rounding.
+    output, equal to the dense convolution up to float rounding, in channels-last memory (for
+    convolutions that follow) or, ``channels_last=False``, contiguous NCHW (the reached cells'
+    sums are formed as rows, then written into the channel planes: no transposing copy of
+    the whole map).
     """
     _check_pillars(coords)
     cout, cin, kh, kw = weight.shape
@@ -305,8 +308,8 @@ def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny
         raise ValueError(f"pillar features have {feats.shape[1]} channels, the kernel {cin}")
     pad = kh // 2 if padding is None else int(padding)
     ho, wo = (ny + 2 * pad - kh) // stride + 1, (nx + 2 * pad - kw) // stride + 1
-    out = feats.new_zeros(batch_size * ho * wo, cout)
     b, iy, ix = coords[:, 0], coords[:, 2], coords[:, 3]
+    targets, products = [], []
     for dy in range(kh):
         for dx in range(kw):
             # output row oy reads input row oy * stride + dy - pad
@@ -317,9 +320,21 @@ def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny
             sel = ok.nonzero().squeeze(1)
             if not len(sel):
                 continue
-            tgt = (b[sel] * ho + ty[sel] // stride) * wo + tx[sel] // stride
-            out.index_add_(0, tgt, feats[sel] @ weight[:, :, dy, dx].t())
-    out = out.view(batch_size, ho, wo, cout).permute(0, 3, 1, 2)
+            targets.append((b[sel] * ho + ty[sel] // stride) * wo + tx[sel] // stride)
+            products.append(feats[sel] @ weight[:, :, dy, dx].t())
+    if channels_last:
+        out = feats.new_zeros(batch_size * ho * wo, cout)
+        for tgt, prod in zip(targets, products):
+            out.index_add_(0, tgt, prod)
+        out = out.view(batch_size, ho, wo, cout).permute(0, 3, 1, 2)
+    else:
+        out = feats.new_zeros(batch_size, cout, ho * wo)
+        if targets:
+            tgt = torch.cat(targets)
+            cells, row = torch.unique(tgt, return_inverse=True)   # the reached cells
+            sums = feats.new_zeros(len(cells), cout).index_add_(0, row, torch.cat(products))
+            out[cells // (ho * wo), :, cells % (ho * wo)] = sums
+        out = out.view(batch_size, cout, ho, wo)
     return out if bias is None else out + bias.view(1, -1, 1, 1)
 
 
@@ -460,7 +475,7 @@ class RadarEncoder(nn.Module):
         if self.proj is not None:  # proj(PillarScatter(...)), its convolution from the pillars
             conv = self.proj[0]
             x = self.proj[1:](sparse_conv2d(self.pfn(v), v.coords, v.batch_size, self.ny, self.nx,
-                                            conv.weight, conv.bias))
+                                            conv.weight, conv.bias, channels_last=False))
         else:
             x = self.scatter(self.pfn(v), v.coords, v.batch_size)  # (B, 64, ny, nx)
         outs = [x]
