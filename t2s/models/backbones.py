@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 from ..io import state_dict_mismatch
 from .efficientnet import build_efficientnet_lite0
+from .norm import batch_norm_eval, freeze_batch_norm
 
 __all__ = ["BasicBlock", "Bottleneck", "ResNet", "FPN", "CameraEncoder",
            "build_camera_encoder", "RESNET_SPECS", "load_state_dict_file"]
@@ -197,10 +198,7 @@ class ResNet(nn.Module):
             for p in m.parameters():
                 p.requires_grad_(False)
         if self.frozen_bn:
-            for m in self.modules():
-                if isinstance(m, nn.BatchNorm2d):
-                    for p in m.parameters():
-                        p.requires_grad_(False)
+            freeze_batch_norm(self)
 
     def train(self, mode: bool = True) -> "ResNet":
         """Train mode except for frozen stages and (``norm_eval``) every BatchNorm."""
@@ -209,9 +207,7 @@ class ResNet(nn.Module):
             for m in self._frozen_modules():
                 m.eval()
             if self.norm_eval:
-                for m in self.modules():
-                    if isinstance(m, nn.BatchNorm2d):
-                        m.eval()
+                batch_norm_eval(self)
         return self
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:

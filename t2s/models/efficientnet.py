@@ -50,6 +50,7 @@ import torch.nn.functional as F
 
 from ..errors import DataError
 from ..io import state_dict_mismatch
+from .norm import batch_norm_eval, freeze_batch_norm
 
 __all__ = ["CameraWeightsError", "LITE0_STAGES", "WEIGHTS_PACKAGE", "WEIGHTS_FILE",
            "SameConv2d", "MBConvBlock", "EfficientNetLite0", "packaged_weights",
@@ -233,18 +234,13 @@ class EfficientNetLite0(nn.Module):
 
     def _freeze(self) -> None:
         if self.frozen_bn:
-            for m in self.modules():
-                if isinstance(m, nn.BatchNorm2d):
-                    for p in m.parameters():
-                        p.requires_grad_(False)
+            freeze_batch_norm(self)
 
     def train(self, mode: bool = True) -> "EfficientNetLite0":
         """Train mode except (``norm_eval`` / ``frozen_bn``) every BatchNorm."""
         super().train(mode)
         if mode and self.norm_eval:
-            for m in self.modules():
-                if isinstance(m, nn.BatchNorm2d):
-                    m.eval()
+            batch_norm_eval(self)
         return self
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
