@@ -2,6 +2,7 @@
 base: lite
 data:
   image_scale: 0.5
+  cache_dir: ""             # tests write nothing beside their roots
 model:
   dim: 32
   num_heads: 2

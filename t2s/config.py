@@ -58,6 +58,9 @@ class DataConfig:
     repeat: int = 2                     # RepeatDataset factor (paper: 2)
     max_lidar_points: int = 0           # 0 = keep all; else random subsample in training (CPU)
     num_workers: int = 0
+    cache_dir: str = ""                 # "" = off; else prepared samples are kept here, one file
+    #   a frame (relative: inside data.root; t2s.data.dataset.SampleCache, invalidated when the
+    #   frame's files or the data code change)
 
 
 @dataclass

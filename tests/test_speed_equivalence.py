@@ -365,3 +365,70 @@ def test_image_normalisation_is_bitwise_the_old_one():
     t = torch.from_numpy(img.copy()).permute(2, 0, 1).float() / 255.0     # 7de488b
     old = (t - torch.tensor(IMAGENET_MEAN).view(3, 1, 1)) / torch.tensor(IMAGENET_STD).view(3, 1, 1)
     assert torch.equal(_normalise(img), old)
+
+
+# -- data: per-frame cache of prepared samples ---------------------------------------------------
+def _same_sample(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        if k == "target":
+            for kk in a[k]:
+                assert torch.equal(a[k][kk], b[k][kk]), (k, kk)
+        elif torch.is_tensor(a[k]) or torch.is_tensor(b[k]):
+            assert torch.equal(a[k], b[k]), k
+        else:
+            assert a[k] == b[k], k
+
+
+def test_cached_samples_equal_uncached_ones(tmp_path):
+    from engine_root import make_tiny_root
+
+    from t2s.data.dataset import GroundingDataset
+    root = make_tiny_root(tmp_path / "root", n_train=4, n_val=1)
+    for scale in (1.0, 0.5):                       # no resize (uint8 kept) and a resize
+        kw = dict(train=True, flip_prob=0.5, max_lidar_points=50, seed=3, image_scale=scale,
+                  point_range=(0.0, -6.4, -3.0, 25.6, 6.4, 2.0))
+        plain = GroundingDataset(root, "train", **kw)
+        cache = tmp_path / f"cache{scale}"
+        for rep in range(2):                       # the first pass writes, the second reads
+            cached = GroundingDataset(root, "train", cache_dir=cache, **kw)
+            for epoch in (0, 1):
+                plain.set_epoch(epoch)
+                cached.set_epoch(epoch)
+                for i in range(len(plain)):
+                    _same_sample(cached[i], plain[i])
+        assert len(list(cache.glob("*/*.npz"))) == len(plain)
+
+
+def test_cache_follows_the_frame_files_and_the_options(tmp_path):
+    import os
+
+    from engine_root import make_tiny_root
+
+    from t2s.data.dataset import GroundingDataset
+    root = make_tiny_root(tmp_path / "root", n_train=2, n_val=1)
+    cache = tmp_path / "cache"
+    ds = GroundingDataset(root, "train", cache_dir=cache)
+    fid = ds.ids[0]
+    assert ds[0]["prompt"] != "the purple bus"
+    prompt = next(root.glob(f"lidar/training/prompt/{fid}.txt"))
+    prompt.write_text("the purple bus\n")
+    os.utime(prompt, ns=(prompt.stat().st_atime_ns, prompt.stat().st_mtime_ns + 10 ** 9))
+    assert GroundingDataset(root, "train", cache_dir=cache)[0]["prompt"] == "the purple bus"
+    GroundingDataset(root, "train", cache_dir=cache, point_range=(0, -5, -3, 20, 5, 2))[0]
+    assert len(list(cache.iterdir())) == 2          # other options: another key
+
+
+def test_cache_folder_of_a_config(tmp_path):
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    import yaml
+
+    from t2s.config import CONFIG_DIR
+    from t2s.data.dataset import cache_folder
+    assert cache_folder(SimpleNamespace(root="data/r", cache_dir=".c")) == Path("data/r/.c")
+    assert cache_folder(SimpleNamespace(root="r", cache_dir=str(tmp_path))) == tmp_path
+    assert cache_folder(SimpleNamespace(root="r", cache_dir="")) is None
+    presets = {n: yaml.safe_load((CONFIG_DIR / f"{n}.yaml").read_text()) for n in ("lite", "tiny")}
+    assert presets["lite"]["data"]["cache_dir"] and presets["tiny"]["data"]["cache_dir"] == ""

@@ -29,6 +29,12 @@ Conventions and choices
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -192,7 +198,7 @@ class GroundingDataset(Dataset):
                  point_range=(0.0, -25.6, -3.0, 51.2, 25.6, 2.0), image_scale: float = 1.0,
                  train: bool = False, flip_prob: float = 0.5, range_filter: bool = True,
                  max_lidar_points: int = 0, seed: int = 0, vod_root=None,
-                 side_prompts: str = "rewrite"):
+                 side_prompts: str = "rewrite", cache_dir=None):
         if side_prompts not in SIDE_PROMPT_MODES:
             raise ValueError(f"data.flip_side_prompts must be one of "
                              f"{', '.join(SIDE_PROMPT_MODES)}, got {side_prompts!r}")
@@ -217,6 +223,8 @@ class GroundingDataset(Dataset):
         self.max_lidar_points = int(max_lidar_points)
         self.seed = int(seed)
         self.epoch = 0
+        self.cache = (SampleCache(cache_dir, self.root, self.modalities, self.point_range,
+                                  self.image_scale, self.range_filter) if cache_dir else None)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -230,7 +238,17 @@ class GroundingDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, int(index)])
 
     def __getitem__(self, index: int) -> dict:
-        return self.item(index)[1]
+        if self.cache is None:
+            return self.item(index)[1]
+        fid = self.ids[index % len(self.ids)]
+        prepared = self.cache.get(fid)
+        if prepared is None:
+            prepared = self.cache.put(fid, prepare_sample(
+                self.root.frame(fid, split=self.split), self.modalities, self.point_range,
+                self.image_scale, self.range_filter))
+        rng = self.rng(index)                # the same draws as item(): flip, then subsample
+        flip = self.flip_prob > 0 and rng.random() < self.flip_prob
+        return finish_sample(prepared, flip, self.max_lidar_points, rng, self.side_prompts)
 
     def item(self, index: int) -> tuple:
         """``(Frame, sample dict)`` of ``index`` (evaluation keeps the frame for its records)."""
@@ -249,7 +267,17 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
     A flip rewrites the prompt's side words; a prompt the flip cannot keep true (see
     :func:`t2s.data.flip.flip_prompt`, ``side_prompts`` = ``rewrite`` | ``skip``) is not
     flipped (``sample["flipped"]`` says what was done).
+    ``= finish_sample(prepare_sample(frame, ...), flip, max_lidar_points, rng, side_prompts)``.
     """
+    return finish_sample(prepare_sample(frame, modalities, point_range, image_scale, range_filter),
+                         flip, max_lidar_points, rng, side_prompts)
+
+
+def prepare_sample(frame, modalities, point_range, image_scale=1.0, range_filter=True) -> dict:
+    """The part of :func:`make_sample` that draws nothing at random (what
+    :class:`SampleCache` keeps): labels, calibration scaled to the input image, the image
+    (ImageNet-normalised and resized; kept as uint8 ``image_u8`` when no resize is needed),
+    range-filtered points and boxes."""
     boxes = np.asarray(frame.boxes, dtype=np.float32).reshape(-1, 7)
     try:
         labels = np.array([CLASS_INDEX[str(c)] for c in frame.classes], dtype=np.int64)
@@ -257,26 +285,29 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
         raise DataError(f"frame {frame.frame_id}: class {e.args[0]!r} is not a VoD class "
                         f"({', '.join(VOD_CLASSES)})") from None
     lidar2img = np.asarray(frame.calib_lidar.sensor_to_img, dtype=np.float64)
-    sample = {"frame_id": str(frame.frame_id), "prompt": frame.prompt or "", "flipped": flip}
-    if flip:
-        mirrored = flip_prompt(sample["prompt"], getattr(frame, "meaning", None), side_prompts)
-        flip = mirrored is not None
-        sample.update(prompt=mirrored if flip else sample["prompt"], flipped=flip)
+    p = {"frame_id": str(frame.frame_id), "prompt": frame.prompt or "",
+         "meaning": getattr(frame, "meaning", None)}
 
-    image = None
     # image_scale is the input size relative to VoD's full-resolution camera; a root written
     # already shrunk (synthetic --image-scale) is resized by the remaining factor only, and
     # never enlarged (a root smaller than the requested scale is used at its own size)
     image_scale = min(1.0, float(image_scale) / float(getattr(frame, "pixel_scale", 1.0) or 1.0))
     if "camera" in modalities:
-        image = _normalise(frame.image)
-        image, sx, sy = resize_image(image, image_scale)
-        lidar2img = scale_lidar2img(lidar2img, sx, sy)
+        pixels = frame.image
+        H, W = np.shape(pixels)[:2]
+        if (max(1, int(round(H * image_scale))), max(1, int(round(W * image_scale)))) == (H, W):
+            p["image_u8"] = np.ascontiguousarray(pixels, dtype=np.uint8)  # resize_image: none
+            p["image_hw"] = (H, W)
+            lidar2img = scale_lidar2img(lidar2img, 1.0, 1.0)
+        else:
+            image, sx, sy = resize_image(_normalise(pixels), image_scale)
+            lidar2img = scale_lidar2img(lidar2img, sx, sy)
+            p["image"], p["image_hw"] = image, tuple(image.shape[-2:])
     else:  # no camera: lidar2img kept consistent anyway (size (0, 0) when no image exists)
         W, H = frame.image_size if frame.image_size is not None else (0, 0)
         sx = sy = image_scale
         lidar2img = scale_lidar2img(lidar2img, sx, sy)
-        image_hw = (int(round(H * sy)), int(round(W * sx)))
+        p["image_hw"] = (int(round(H * sy)), int(round(W * sx)))
 
     lidar = np.asarray(frame.lidar, dtype=np.float32) if "lidar" in modalities else None
     radar = np.asarray(frame.radar_lidar, dtype=np.float32) if "radar" in modalities else None
@@ -287,6 +318,25 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
             radar = radar[in_range_points(radar, point_range)]
         keep = in_range_boxes(boxes, point_range)
         boxes, labels = boxes[keep], labels[keep]
+    p.update(boxes=boxes, labels=labels, lidar2img=lidar2img, lidar=lidar, radar=radar)
+    return p
+
+
+def finish_sample(p: dict, flip=False, max_lidar_points=0, rng=None,
+                  side_prompts="rewrite") -> dict:
+    """The rest of :func:`make_sample` on a :func:`prepare_sample` dict (left unchanged):
+    the LiDAR subsample, the flip, tensors."""
+    sample = {"frame_id": p["frame_id"], "prompt": p["prompt"], "flipped": flip}
+    if flip:
+        mirrored = flip_prompt(sample["prompt"], p["meaning"], side_prompts)
+        flip = mirrored is not None
+        sample.update(prompt=mirrored if flip else sample["prompt"], flipped=flip)
+    image = p.get("image")
+    if "image_u8" in p:
+        image = _normalise(p["image_u8"])
+    image_hw = p["image_hw"]
+    boxes, labels, lidar2img = p["boxes"], p["labels"], p["lidar2img"]
+    lidar, radar = p["lidar"], p["radar"]
     if lidar is not None and max_lidar_points and len(lidar) > max_lidar_points:
         rng = rng if rng is not None else np.random.default_rng(0)
         lidar = lidar[np.sort(rng.choice(len(lidar), max_lidar_points, replace=False))]
@@ -304,14 +354,116 @@ def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
 
     sample.update(
         image=image,
-        image_hw=tuple(image.shape[-2:]) if image is not None else image_hw,
+        image_hw=tuple(image.shape[-2:]) if image is not None else tuple(image_hw),
         lidar2img=torch.from_numpy(lidar2img.astype(np.float32)),
         lidar=torch.from_numpy(np.ascontiguousarray(lidar)) if lidar is not None else None,
         radar=torch.from_numpy(np.ascontiguousarray(radar)) if radar is not None else None,
         target={"boxes": torch.from_numpy(np.ascontiguousarray(boxes, dtype=np.float32)),
-                "labels": torch.from_numpy(labels)},
+                "labels": torch.from_numpy(np.asarray(labels, dtype=np.int64))},
     )
     return sample
+
+
+# -- per-frame cache of prepared samples ------------------------------------------------------------
+#: bump when prepare_sample's output changes in a way the hashed sources below do not show
+CACHE_FORMAT = 1
+_CACHE_SOURCES = ("t2s.data.dataset", "t2s.data.vod", "t2s.data.kitti", "t2s.data.calib",
+                  "t2s.geometry", "t2s.sensors")
+_ARRAYS = ("boxes", "labels", "lidar2img", "lidar", "radar", "image", "image_u8")
+
+
+def _code_hash() -> str:
+    """Hash of the sources that read and prepare a frame (an edit invalidates the cache)."""
+    h = hashlib.sha1(str(CACHE_FORMAT).encode())
+    for name in _CACHE_SOURCES:
+        mod = sys.modules.get(name) or __import__(name, fromlist=["_"])
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()
+
+
+class SampleCache:
+    """:func:`prepare_sample` results on disk, one ``.npz`` per frame (uncompressed).
+
+    ``cache_dir/<key>/<frame id>.npz``; ``key`` hashes the root (its resolved path), the
+    preparation options (sensors, radar variant, point range, image scale, range filter) and
+    the sources of the data pipeline (any edit to them starts a new key). Every file also
+    records the size and modification time of the frame's own files in the root (every file
+    named ``<frame id>.*``) and of the root's top-level files: a frame whose files changed is
+    prepared again. The random part of a sample (subsample, flip) is drawn after loading, so a
+    cached sample equals an uncached one (tests/test_speed_equivalence.py). Old keys are not
+    removed (delete the folder to reclaim the space).
+    """
+
+    def __init__(self, cache_dir, vod_root, modalities, point_range, image_scale, range_filter):
+        root = Path(vod_root.root).resolve()
+        self.root = root
+        opts = {"root": str(root), "radar": getattr(vod_root, "radar", None),
+                "modalities": list(modalities), "point_range": list(point_range),
+                "image_scale": float(image_scale), "range_filter": bool(range_filter),
+                "code": _code_hash()}
+        key = hashlib.sha1(json.dumps(opts, sort_keys=True).encode()).hexdigest()[:20]
+        self.dir = Path(cache_dir) / key
+        self._stats = None
+
+    def _frame_stats(self) -> dict:
+        """frame id -> stamp of its files (and the root's top-level files), one walk."""
+        if self._stats is None:
+            per, top = {}, []
+            for base, dirs, files in os.walk(self.root):
+                dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+                for f in sorted(files):
+                    st = os.stat(os.path.join(base, f))
+                    entry = f"{os.path.relpath(os.path.join(base, f), self.root)}:{st.st_size}:" \
+                            f"{st.st_mtime_ns}"
+                    if base == str(self.root):
+                        top.append(entry)
+                    else:
+                        per.setdefault(f.split(".")[0], []).append(entry)
+            top = "|".join(top)
+            self._stats = {k: hashlib.sha1(("|".join(v) + "#" + top).encode()).hexdigest()
+                           for k, v in per.items()}
+        return self._stats
+
+    def _stamp(self, frame_id) -> str:
+        return self._frame_stats().get(str(frame_id), "")
+
+    def _path(self, frame_id) -> Path:
+        return self.dir / f"{frame_id}.npz"
+
+    def get(self, frame_id) -> dict | None:
+        path = self._path(frame_id)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                if meta.get("stamp") != self._stamp(frame_id):
+                    return None
+                p = {k: (z[k] if k in z.files else None) for k in _ARRAYS}
+        except (OSError, KeyError, ValueError):
+            return None
+        if p["image"] is not None:
+            p["image"] = torch.from_numpy(p["image"])
+        if p["image_u8"] is None:
+            del p["image_u8"]
+        p.update(frame_id=meta["frame_id"], prompt=meta["prompt"], meaning=meta["meaning"],
+                 image_hw=tuple(meta["image_hw"]))
+        return p
+
+    def put(self, frame_id, p: dict) -> dict:
+        """Store ``p`` (returned as it is); a failed write leaves no file behind."""
+        meta = {"stamp": self._stamp(frame_id), "frame_id": p["frame_id"], "prompt": p["prompt"],
+                "meaning": p["meaning"], "image_hw": list(p["image_hw"])}
+        arrays = {k: (p[k].numpy() if torch.is_tensor(p[k]) else p[k])
+                  for k in _ARRAYS if p.get(k) is not None}
+        path = self._path(frame_id)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "wb") as f:
+                np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+            os.replace(tmp, path)
+        except (OSError, TypeError, ValueError):   # read-only or full disk, odd meaning: uncached
+            tmp.unlink(missing_ok=True)
+        return p
 
 
 class RepeatDataset(Dataset):
@@ -378,6 +530,15 @@ def collate(samples: list) -> dict:
     }
 
 
+def cache_folder(data_cfg) -> Path | None:
+    """``data.cache_dir`` as a folder (a relative one lies inside ``data.root``); None: off."""
+    folder = getattr(data_cfg, "cache_dir", "")
+    if not folder:
+        return None
+    folder = Path(folder).expanduser()
+    return folder if folder.is_absolute() else Path(data_cfg.root) / folder
+
+
 def build_dataset(cfg, split: str, train: bool, seed: int = 0):
     """GroundingDataset (wrapped in RepeatDataset for training) from a top-level ``Config``
     (its ``data`` section, and the model's sensor set and point range)."""
@@ -387,7 +548,8 @@ def build_dataset(cfg, split: str, train: bool, seed: int = 0):
                           train=train, flip_prob=data_cfg.flip_prob,
                           range_filter=data_cfg.range_filter,
                           max_lidar_points=data_cfg.max_lidar_points, seed=seed,
-                          side_prompts=data_cfg.flip_side_prompts)
+                          side_prompts=data_cfg.flip_side_prompts,
+                          cache_dir=cache_folder(data_cfg))
     if train and data_cfg.repeat > 1:
         return RepeatDataset(ds, data_cfg.repeat)
     return ds
