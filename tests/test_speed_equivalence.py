@@ -432,3 +432,19 @@ def test_cache_folder_of_a_config(tmp_path):
     assert cache_folder(SimpleNamespace(root="r", cache_dir="")) is None
     presets = {n: yaml.safe_load((CONFIG_DIR / f"{n}.yaml").read_text()) for n in ("lite", "tiny")}
     assert presets["lite"]["data"]["cache_dir"] and presets["tiny"]["data"]["cache_dir"] == ""
+
+
+def test_in_map_kernel_mass_is_grid_sample_of_ones():
+    from t2s.models.deform_attn import _in_map_mass
+    g = torch.Generator().manual_seed(12)
+    grid = (torch.rand(2, 7, 5, 2, generator=g, dtype=torch.float64) * 2.6 - 1.3)
+    grid[0, 0, 0] = torch.tensor([-1.0, 1.0], dtype=torch.float64)   # on the map's edges
+    grid.requires_grad_(True)
+    for h, w in [(4, 6), (1, 1), (3, 2)]:
+        ref = F.grid_sample(torch.ones(2, 1, h, w, dtype=torch.float64), grid, mode="bilinear",
+                            padding_mode="zeros", align_corners=False)[:, 0]
+        got = _in_map_mass(grid, h, w)
+        torch.testing.assert_close(got, ref, **F64)
+        gr, = torch.autograd.grad(ref.sum(), grid)
+        gg, = torch.autograd.grad(got.sum(), grid)
+        torch.testing.assert_close(gg, gr, **F64)

@@ -94,13 +94,24 @@ def ms_deform_attn_maps(maps: list[torch.Tensor], weight: torch.Tensor, bias: to
     if bias is not None:
         u = None                                    # (B, Hh * Nq): weighted in-range kernel mass
         for lvl, m in enumerate(maps):
-            ones = m.new_ones(1, 1, m.shape[-2], m.shape[-1])
-            k = F.grid_sample(ones, grids[lvl].to(m.dtype).reshape(1, b * hh * nq, npt, 2),
-                              mode="bilinear", padding_mode="zeros", align_corners=False)
-            ul = (k.view(b, 1, hh * nq, npt) * attn[lvl]).sum(-1).view(b, hh * nq)
+            k = _in_map_mass(grids[lvl].to(m.dtype), m.shape[-2], m.shape[-1])  # (B, Hh*Nq, P)
+            ul = (k * attn[lvl][:, 0]).sum(-1)
             u = ul if u is None else u + ul
         out = out + u.view(b, hh, nq, 1) * bias.view(1, hh, 1, dh)
     return out.permute(0, 2, 1, 3).reshape(b, nq, hh * dh)
+
+
+def _in_map_mass(grid: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """``grid_sample`` of an ``h x w`` map of ones at ``grid (..., 2)`` (bilinear, zeros
+    padding, ``align_corners=False``): the part of each bilinear kernel inside the map,
+    separable into the x and y weights that fall on existing columns and rows."""
+    def axis(g, n):
+        i = ((g + 1) * n - 1) / 2                   # grid_sample's pixel coordinate
+        i0 = torch.floor(i)
+        inside0 = ((i0 >= 0) & (i0 < n)).to(g)
+        inside1 = ((i0 >= -1) & (i0 < n - 1)).to(g)
+        return (i0 + 1 - i) * inside0 + (i - i0) * inside1
+    return axis(grid[..., 0], w) * axis(grid[..., 1], h)
 
 
 def init_circle_offsets(linear: nn.Linear, heads: int, levels: int, points: int) -> None:

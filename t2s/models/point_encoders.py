@@ -189,7 +189,7 @@ class _SegmentMax(torch.autograd.Function):
     def backward(ctx, grad):
         values, index, counts, out = ctx.saved_tensors
         hit = values == out.index_select(0, index)                       # (N, C) ties
-        ties = torch.segment_reduce(hit.to(grad.dtype), "sum", lengths=counts, axis=0, unsafe=True)
+        ties = grad.new_zeros(grad.shape).index_add_(0, index, hit.to(grad.dtype))  # exact counts
         return (grad / ties).index_select(0, index) * hit, None, None
 
 
@@ -309,31 +309,42 @@ def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny
     pad = kh // 2 if padding is None else int(padding)
     ho, wo = (ny + 2 * pad - kh) // stride + 1, (nx + 2 * pad - kw) // stride + 1
     b, iy, ix = coords[:, 0], coords[:, 2], coords[:, 3]
-    targets, products = [], []
-    for dy in range(kh):
-        for dx in range(kw):
-            # output row oy reads input row oy * stride + dy - pad
-            ty, tx = iy + (pad - dy), ix + (pad - dx)
-            ok = (ty >= 0) & (tx >= 0) & (ty < ho * stride) & (tx < wo * stride)
-            if stride > 1:
+    cells = batch_size * ho * wo                   # one past the last cell: "no target"
+    if stride == 1:
+        # every pillar reaches its k x k window: all products in one matmul, the few that
+        # fall off the map sent to the extra row `cells` (dropped)
+        dy = torch.arange(kh, device=b.device).repeat_interleave(kw)
+        dx = torch.arange(kw, device=b.device).repeat(kh)
+        ty, tx = iy[:, None] + (pad - dy), ix[:, None] + (pad - dx)              # (P, k*k)
+        ok = (ty >= 0) & (tx >= 0) & (ty < ho) & (tx < wo)
+        targets = [torch.where(ok, (b[:, None] * ho + ty) * wo + tx, cells).reshape(-1)]
+        products = [(feats @ weight.permute(1, 2, 3, 0).reshape(cin, kh * kw * cout))
+                    .reshape(-1, cout)]
+    else:  # about (k / stride)^2 taps per pillar: each tap's pillars gathered
+        targets, products = [], []
+        for dy in range(kh):
+            for dx in range(kw):
+                # output row oy reads input row oy * stride + dy - pad
+                ty, tx = iy + (pad - dy), ix + (pad - dx)
+                ok = (ty >= 0) & (tx >= 0) & (ty < ho * stride) & (tx < wo * stride)
                 ok &= (ty % stride == 0) & (tx % stride == 0)
-            sel = ok.nonzero().squeeze(1)
-            if not len(sel):
-                continue
-            targets.append((b[sel] * ho + ty[sel] // stride) * wo + tx[sel] // stride)
-            products.append(feats[sel] @ weight[:, :, dy, dx].t())
+                sel = ok.nonzero().squeeze(1)
+                if len(sel):
+                    targets.append((b[sel] * ho + ty[sel] // stride) * wo + tx[sel] // stride)
+                    products.append(feats[sel] @ weight[:, :, dy, dx].t())
     if channels_last:
-        out = feats.new_zeros(batch_size * ho * wo, cout)
+        out = feats.new_zeros(cells + 1, cout)
         for tgt, prod in zip(targets, products):
             out.index_add_(0, tgt, prod)
-        out = out.view(batch_size, ho, wo, cout).permute(0, 3, 1, 2)
+        out = out[:cells].view(batch_size, ho, wo, cout).permute(0, 3, 1, 2)
     else:
         out = feats.new_zeros(batch_size, cout, ho * wo)
         if targets:
-            tgt = torch.cat(targets)
-            cells, row = torch.unique(tgt, return_inverse=True)   # the reached cells
-            sums = feats.new_zeros(len(cells), cout).index_add_(0, row, torch.cat(products))
-            out[cells // (ho * wo), :, cells % (ho * wo)] = sums
+            reached, row = torch.unique(torch.cat(targets), return_inverse=True)
+            sums = feats.new_zeros(len(reached), cout).index_add_(0, row, torch.cat(products))
+            if int(reached[-1]) == cells:           # the "no target" row
+                reached, sums = reached[:-1], sums[:-1]
+            out[reached // (ho * wo), :, reached % (ho * wo)] = sums
         out = out.view(batch_size, cout, ho, wo)
     return out if bias is None else out + bias.view(1, -1, 1, 1)
 
