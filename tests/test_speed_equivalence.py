@@ -137,6 +137,28 @@ def test_sample_then_project_gradcheck():
     assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc, attn), eps=1e-6, atol=1e-6)
 
 
+def test_tapped_maps_gradcheck():
+    """Every sampling of a tapped map adds into one gradient buffer: gradcheck with the map
+    sampled twice (two decoder layers)."""
+    from t2s.models.deform_attn import tap
+    shapes, b, c, hh, nq, npt = [(4, 5), (2, 3)], 1, 4, 2, 2, 2
+    maps = _maps(shapes, b, c, torch.float64, grad=True)
+    loc, attn = _locs(b, nq, hh, len(shapes), npt, torch.float64)
+    loc2, _ = _locs(b, nq, hh, len(shapes), npt, torch.float64, seed=7)
+    g = torch.Generator().manual_seed(3)
+    weight = torch.randn(c, c, generator=g, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(c, generator=g, dtype=torch.float64, requires_grad=True)
+    loc.requires_grad_(True)
+
+    def fn(m0, m1, w, bb, lc):
+        pairs = [tap(m0 * 1.0), tap(m1)]             # a tapped non-leaf and a tapped leaf
+        ms, gs = [p[0] for p in pairs], [p[1] for p in pairs]
+        return (ms_deform_attn_maps(ms, w, bb, lc, attn, gs) * 2
+                + ms_deform_attn_maps(ms, w, bb, loc2, attn, gs) + ms[0].sum())
+
+    assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc), eps=1e-6, atol=1e-6)
+
+
 def test_deform_branch_equals_old_code_float32_with_gradients():
     torch.manual_seed(0)
     shapes, b, c, hh, nq, npt = [(9, 11), (5, 6), (3, 3)], 2, 16, 4, 5, 3
@@ -192,6 +214,41 @@ def test_lrps_and_mafs_outputs_equal_old_branches():
                                     gate, "before" if gate is not None else None)
             torch.testing.assert_close(outs[m], old[0], **F32)
             torch.testing.assert_close(info[m]["locations"], old[1], **F32)
+
+
+def test_samplers_gradients_through_tapped_maps_equal_plain_ones():
+    mods, levels = ("camera", "lidar", "radar"), {"camera": 2, "lidar": 2, "radar": 1}
+    shapes = {"camera": [(8, 12), (4, 6)], "lidar": [(10, 10), (5, 5)], "radar": [(12, 12)]}
+    cam = torch.tensor([[24.0, -24.0, 0, 0], [16.0, 0, -16.0, 0], [1.0, 0, 0, 0], [0, 0, 0, 1]])
+    torch.manual_seed(5)
+    query, ref = torch.randn(2, 6, 16), torch.rand(2, 6, 3)
+    ref[:, :, 0] = 0.3
+    for spec in ("lrps", "mafs"):
+        s = build_sampler(spec, mods, 16, 4, 3, levels)
+        with torch.no_grad():
+            for p in s.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+        grads = []
+        for tapped in (True, False):
+            feats = {m: _maps(shapes[m], 2, 16, torch.float32, seed=i, grad=True)
+                     for i, m in enumerate(mods)}
+            ctx = SamplerContext(feats=feats, pc_range=torch.tensor([0.0, -25.6, -3.0, 51.2, 25.6, 2.0]),
+                                 text_global=torch.randn(2, 16, generator=torch.Generator().manual_seed(0)),
+                                 lidar2img=cam[None].repeat(2, 1, 1), image_hw=(32, 48))
+            if not tapped:                                       # plain grid_sample gradients
+                ctx.cache.update({("tapped", m): (feats[m], None) for m in mods})
+            else:
+                assert ctx.tapped("lidar")[1] is not None
+            outs, _ = s(query, ref, ctx)
+            outs2, _ = s(query + 0.5, ref * 0.9, ctx)            # a second layer's sampling
+            loss = sum((o * (i + 1)).sum() for i, o in enumerate([*outs.values(), *outs2.values()]))
+            wrt = [x for m in mods for x in feats[m]] + list(s.parameters())
+            grads.append(torch.autograd.grad(loss, wrt, allow_unused=True))
+        for x, y in zip(*grads):
+            if x is None or y is None:
+                assert x is None and y is None
+            else:
+                torch.testing.assert_close(x, y, **F32)
 
 
 # -- pillar encoders: first convolution from the pillars --------------------------------------

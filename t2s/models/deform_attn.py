@@ -62,15 +62,94 @@ def ms_deform_attn(value: torch.Tensor, spatial_shapes, sampling_locations: torc
     return out.view(b, hh * dh, nq).transpose(1, 2).contiguous()        # (B, Nq, Hh*Dh)
 
 
+class MapGrad:
+    """The gradient of one map from all the samplings of one backward pass, in one buffer.
+
+    Autograd gives every ``grid_sample`` of a map its own full-size zero-filled gradient and
+    then adds them up; the decoder samples each map in every layer at a few hundred points.
+    :func:`tap` makes the map's node collect those samplings' sparse contributions into this
+    buffer instead (one full-size buffer a pass) and hand it on once they are all in.
+    """
+    __slots__ = ("buf",)
+
+    def __init__(self):
+        self.buf = None
+
+
+class _Tap(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, m, acc):
+        ctx.acc = acc
+        ctx.set_materialize_grads(False)
+        return m.view_as(m)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        buf, ctx.acc.buf = ctx.acc.buf, None   # every sampling of the map has run (they
+        if buf is None:                        # depend on this node): hand the sum on
+            return grad, None
+        return (buf if grad is None else buf.add_(grad)), None
+
+
+def tap(m: torch.Tensor) -> tuple[torch.Tensor, MapGrad]:
+    """``(m', acc)``: ``m'`` equals ``m``; pass both to :func:`ms_deform_attn_maps` (``grads``)
+    for every sampling of ``m`` in one forward pass."""
+    acc = MapGrad()
+    return _Tap.apply(m, acc), acc
+
+
+class _Sample(torch.autograd.Function):
+    """``grid_sample(m, grid)`` (bilinear, zeros padding, ``align_corners=False``) whose map
+    gradient goes to a :class:`MapGrad` (the map must come from :func:`tap`)."""
+
+    @staticmethod
+    def forward(ctx, m, grid, acc):
+        ctx.save_for_backward(m, grid)
+        ctx.acc = acc
+        return F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        m, grid = ctx.saved_tensors
+        grad_grid = None
+        if ctx.needs_input_grad[1]:
+            grad_grid = torch.ops.aten.grid_sampler_2d_backward(
+                grad, m, grid, 0, 0, False, [False, True])[1]
+        if ctx.needs_input_grad[0]:
+            b, c, h, w = m.shape
+            n = grid.shape[1] * grid.shape[2]
+            # grid_sample's corners and weights: pixel i covers [i, i + 1) of (g + 1) * size / 2
+            ix = ((grid[..., 0].reshape(b, n) + 1) * w - 1) / 2
+            iy = ((grid[..., 1].reshape(b, n) + 1) * h - 1) / 2
+            x0, y0 = torch.floor(ix), torch.floor(iy)
+            x1, y1 = x0 + 1, y0 + 1
+            idx, wts = [], []
+            for cx, cy, wgt in ((x0, y0, (x1 - ix) * (y1 - iy)), (x1, y0, (ix - x0) * (y1 - iy)),
+                                (x0, y1, (x1 - ix) * (iy - y0)), (x1, y1, (ix - x0) * (iy - y0))):
+                inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+                idx.append(torch.where(inside, cy * w + cx, 0).long())
+                wts.append(wgt * inside.to(wgt))
+            idx, wts = torch.cat(idx, 1), torch.cat(wts, 1)              # (B, 4n)
+            vals = grad.reshape(b, c, n).repeat(1, 1, 4) * wts[:, None, :].to(grad.dtype)
+            if ctx.acc.buf is None:
+                ctx.acc.buf = torch.zeros_like(m, memory_format=torch.contiguous_format)
+            ctx.acc.buf.view(b, c, h * w).scatter_add_(2, idx[:, None, :].expand(b, c, -1), vals)
+        return None, grad_grid, None
+
+
 def ms_deform_attn_maps(maps: list[torch.Tensor], weight: torch.Tensor, bias: torch.Tensor | None,
-                        sampling_locations: torch.Tensor, attention_weights: torch.Tensor
-                        ) -> torch.Tensor:
+                        sampling_locations: torch.Tensor, attention_weights: torch.Tensor,
+                        grads: list[MapGrad] | None = None) -> torch.Tensor:
     """``ms_deform_attn(Linear(weight, bias)(flatten_maps(maps)) viewed as heads, ...)``,
     computed by sampling ``maps`` first and projecting the samples (module docstring).
 
     maps: list of L (B, C, H_l, W_l); weight (Hh * Dh, C) and bias (Hh * Dh,) of the value
     projection; sampling_locations (B, Nq, Hh, L, P, 2); attention_weights (B, Nq, Hh, L, P)
-    -> (B, Nq, Hh * Dh), heads major as in :func:`ms_deform_attn`.
+    -> (B, Nq, Hh * Dh), heads major as in :func:`ms_deform_attn`. ``grads``: the
+    :class:`MapGrad` of each map where ``maps`` come from :func:`tap` (same values, fewer
+    full-size gradient buffers).
     """
     b, nq, hh, nl, npt, _ = sampling_locations.shape
     if nl != len(maps):
@@ -85,8 +164,10 @@ def ms_deform_attn_maps(maps: list[torch.Tensor], weight: torch.Tensor, bias: to
     attn = attention_weights.permute(3, 0, 2, 1, 4).reshape(nl, b, 1, hh * nq, npt)
     z = None                                        # (B, C, Hh * Nq): weighted raw samples
     for lvl, m in enumerate(maps):
-        s = F.grid_sample(m, grids[lvl].to(m.dtype), mode="bilinear", padding_mode="zeros",
-                          align_corners=False)      # (B, C, Hh * Nq, P)
+        g = grids[lvl].to(m.dtype)
+        s = (_Sample.apply(m, g, grads[lvl]) if grads is not None else
+             F.grid_sample(m, g, mode="bilinear", padding_mode="zeros", align_corners=False))
+        # s: (B, C, Hh * Nq, P)
         zl = (s * attn[lvl]).sum(-1)
         z = zl if z is None else z + zl
     wh = weight.view(hh, dh, cin)

@@ -35,7 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .deform_attn import flatten_maps, init_circle_offsets, level_normalizer, ms_deform_attn_maps
+from .deform_attn import (flatten_maps, init_circle_offsets, level_normalizer, ms_deform_attn_maps,
+                          tap)
 from .registry import Registry
 
 SAMPLERS = Registry("sampler")
@@ -51,6 +52,20 @@ class SamplerContext:
     lidar2img: torch.Tensor | None = None     # (B, 4, 4) LiDAR -> pixel
     image_hw: tuple | None = None             # (H, W) of the (padded) input image
     cache: dict = field(default_factory=dict)  # per-forward scratch (flattened maps)
+
+    def tapped(self, modality: str):
+        """The modality's maps for deformable sampling and their gradient collectors
+        (:func:`t2s.models.deform_attn.tap`: every layer's samplings of a map share one
+        gradient buffer), made once per forward; ``(maps, None)`` without autograd."""
+        key = ("tapped", modality)
+        if key not in self.cache:
+            maps = self.feats[modality]
+            if torch.is_grad_enabled() and any(m.requires_grad for m in maps):
+                pairs = [tap(m) for m in maps]
+                self.cache[key] = ([p[0] for p in pairs], [p[1] for p in pairs])
+            else:
+                self.cache[key] = (maps, None)
+        return self.cache[key]
 
     def flat(self, modality: str):
         """(B, S, C) flattened maps and their shapes, computed once per forward (the samplers
@@ -121,9 +136,10 @@ class DeformBranch(nn.Module):
             nn.init.xavier_uniform_(lin.weight)
             nn.init.zeros_(lin.bias)
 
-    def forward(self, query, anchor, maps, visible=None, gate=None, gate_mode=None):
+    def forward(self, query, anchor, maps, visible=None, gate=None, gate_mode=None, grads=None):
         """``maps``: the modality's L maps (B, C, H_l, W_l); the value projection V_m is
-        applied to the samples (:func:`ms_deform_attn_maps`, equal to projecting the maps)."""
+        applied to the samples (:func:`ms_deform_attn_maps`, equal to projecting the maps);
+        ``grads``: their gradient collectors where ``maps`` are :meth:`SamplerContext.tapped`."""
         b, nq, _ = query.shape
         hh, nl, npt = self.heads, self.levels, self.points
         if len(maps) != nl:
@@ -140,7 +156,7 @@ class DeformBranch(nn.Module):
         omega = level_normalizer(shapes, query.device, query.dtype)      # (L, 2) as (W, H)
         loc = anchor[:, :, None, None, None, :] + delta / omega[None, None, None, :, None, :]
         out = self.out_proj(ms_deform_attn_maps(maps, self.value_proj.weight, self.value_proj.bias,
-                                                loc, attn))               # O_m (B, Nq, C), Eq. 7
+                                                loc, attn, grads))        # O_m (B, Nq, C), Eq. 7
         if visible is not None:
             out = out * visible.unsqueeze(-1).to(out)
         return out, loc, attn
@@ -246,9 +262,10 @@ class LRPS(_Sampler):
         for m in ctx.feats:
             gate = self.modulation(query, ctx.text_global, m) if self.modulate else None
             anchor, visible = anchor_2d(m, ref, ctx)
-            out, loc, attn = self.branches[m](query, anchor, ctx.feats[m],
+            maps, grads = ctx.tapped(m)
+            out, loc, attn = self.branches[m](query, anchor, maps,
                                               visible if m == "camera" else None,
-                                              gate, self.gate_mode)
+                                              gate, self.gate_mode, grads)
             outs[m] = out
             info[m] = {"locations": loc, "weights": attn, "gate": gate, "visible": visible}
         return outs, info
@@ -273,7 +290,8 @@ class MAFS(_Sampler):
             if m == "camera":
                 out, loc, w = self.branches[m](query, anchor, ctx.feats[m], visible)
             else:
-                out, loc, w = self.branches[m](query, anchor, ctx.feats[m])
+                maps, grads = ctx.tapped(m)
+                out, loc, w = self.branches[m](query, anchor, maps, grads=grads)
             outs[m] = out
             info[m] = {"locations": loc, "weights": w, "gate": None, "visible": visible}
         return outs, info
