@@ -10,8 +10,9 @@ of the same names, so every option has one home and one name:
   ``mafs`` | ``detr3d``  (t2s.models.samplers); LRPS reads ``text_hidden``.
 * ``fusion``: ``spma`` | ``sum`` | ``concat_mlp`` | ``cross_attention`` | ``gmu`` | ``se``
   (t2s.models.fusion), a name only; SPMA reads ``gate`` (sample | uniform | per_query),
-  ``topk`` (0 = off, else K), ``topk_mode`` (exclude | literal), ``text_ca`` and
-  ``text_ca_residual``.
+  ``topk`` (0 = off, else K), ``topk_mode`` (exclude | literal | straight_through),
+  ``text_ca`` and ``text_ca_residual``; ``topk_warmup_steps`` (dense softmax for the first N
+  training steps) is read by the trainer.
 * ``text_encoder``: ``minilm`` | ``clip`` | ``small`` | ``none`` (``none`` is the text-free
   row), options in ``text_options`` (t2s.models.text).
 * ``camera_backbone``: ``resnet`` | ``efficientnet_lite0`` (t2s.models.encoders).
@@ -20,6 +21,19 @@ of the same names, so every option has one home and one name:
   ``heatmap`` (reference points at the top-k peaks of a text-conditioned BEV heatmap).
 * ``class_rule``: ``head`` (auxiliary class head) | ``prompt`` (the class named by the prompt,
   applied by post-processing).
+* ``head``: ``detr`` (TSFormer's grounding decoder) | ``centerpoint`` (a BEV centre-heatmap
+  head on the LiDAR / radar maps, t2s.models.heads_bev); registry ``HEADS``
+  (t2s.models.heads), one :class:`t2s.models.heads.HeadSpec` each.
+* ``text_fpn``: ``none`` (TSFormer) | ``cross_attention`` (the paper's text injection for
+  language-agnostic baselines: a cross-attention on every FPN level of every present
+  modality), registry ``TEXT_FPNS`` (t2s.models.text_fpn).
+* ``text_queries``: the global text enters the initial queries (the content term and, with
+  ``query_init="heatmap"``, the FiLM of the heatmap), as LRPS's figure draws it; off for the
+  baselines, whose text comes through ``text_fpn`` only.
+
+Baseline presets (configs/baselines/): FUTR3D = ``sampler=mafs``, ``fusion=sum``,
+``text_fpn=cross_attention``, ``text_queries=false``; CenterPoint = ``head=centerpoint``,
+``text_fpn=cross_attention`` on ``sensors=R5``.
 
 Presets: :func:`model_preset` ``"paper"`` (the paper's implementation details) and ``"lite"``
 (sized for steps per minute on 2 CPU cores).
@@ -32,8 +46,10 @@ from dataclasses import dataclass, field
 from ..sensors import parse_sensors
 from .encoders import CAMERA_BACKBONES
 from .fusion import GATES, TOPK_MODES, check_fusion
+from .heads import HEADS
 from .samplers import SAMPLERS
 from .text import TEXT_ENCODERS, check_text_options
+from .text_fpn import TEXT_FPNS
 
 PAPER_POINT_RANGE = (0.0, -25.6, -3.0, 51.2, 25.6, 2.0)
 LAYOUTS = ("per_layer", "once")
@@ -59,7 +75,10 @@ class ModelConfig:
     fusion: str = "spma"
     gate: str = "sample"                # SPMA gate: sample | uniform | per_query
     topk: int = 2                       # SPMA Top-K (paper best: 2); 0 = off
-    topk_mode: str = "exclude"          # exclude (masked logits -inf) | literal (z * m)
+    topk_mode: str = "exclude"          # exclude (masked logits -inf) | literal (z * m) |
+    #   straight_through (exclude's weights, the dense softmax's gradient)
+    topk_warmup_steps: int = 0          # SPMA uses the dense softmax for the first N training
+    #   steps (the trainer sets it: t2s.models.fusion.set_topk_warmup); 0 = Top-K throughout
     text_ca: bool = True                # SPMA text cross-attention (Eq. 13-15)
     text_ca_residual: bool = True       # SPMA F_c = F_s + MHA(...) (False: the letter of Eq. 15)
     text_hidden: int = 128              # hidden width of LRPS's phi_m
@@ -82,10 +101,15 @@ class ModelConfig:
     radar_pillar: tuple = (0.2, 0.2)    # radar pillar size (m), paper 0.2
     radar_levels: int = 1
     query_init: str = "learned"         # learned | heatmap
-    heatmap_size: tuple = (64, 64)      # (ny, nx) grid of the query heatmap
+    heatmap_size: tuple = (64, 64)      # (ny, nx) grid of the query heatmap (and of the
+    #   centerpoint head's output)
     heatmap_sigma: float = 1.0          # Gaussian radius (cells) of the heatmap targets
     class_rule: str = "head"            # head | prompt
     num_classes: int = 13               # len(t2s.data.kitti.VOD_CLASSES)
+    head: str = "detr"                  # detr (grounding decoder) | centerpoint (BEV heatmap)
+    text_fpn: str = "none"              # none | cross_attention: text into
+    #   every FPN level of every present modality (the baselines)
+    text_queries: bool = True           # global text into the initial queries (TSFormer)
 
     # -- round trip ----------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -152,6 +176,8 @@ class ModelConfig:
         choice("topk_mode", TOPK_MODES)
         if self.topk < 0:
             raise ValueError(f"model.topk must be 0 (off) or a positive K, got {self.topk}")
+        if self.topk_warmup_steps < 0:
+            raise ValueError(f"model.topk_warmup_steps must be >= 0, got {self.topk_warmup_steps}")
         try:
             check_fusion(self.fusion)
         except ValueError as e:
@@ -161,6 +187,9 @@ class ModelConfig:
         check_text_options(self.text_encoder, self.text_options)  # names model.text_options
         choice("query_init", QUERY_INITS)
         choice("class_rule", CLASS_RULES)
+        choice("head", HEADS.names())
+        choice("text_fpn", TEXT_FPNS.names())
+        HEADS.get(self.head).check(self)
         if self.camera_depth not in (18, 34, 50, 101, 152):
             raise ValueError(f"model.camera_depth must be one of 18/34/50/101/152, "
                              f"got {self.camera_depth}")
@@ -178,11 +207,12 @@ class ModelConfig:
         if self.lidar_levels < len(self.lidar_bev_channels):
             raise ValueError(f"model.lidar_levels ({self.lidar_levels}) must be >= the number of "
                              f"LiDAR BEV stages ({len(self.lidar_bev_channels)})")
-        if self.query_init == "heatmap":
-            if not {"lidar", "radar"} & set(mods):
-                raise ValueError("model.query_init = 'heatmap' needs a BEV modality (lidar or "
-                                 f"radar) in model.sensors, got {self.sensors!r}; use "
-                                 "model.query_init=learned for a camera-only model")
+        query_heatmap = self.query_init == "heatmap" and self.head == "detr"
+        if query_heatmap and not {"lidar", "radar"} & set(mods):
+            raise ValueError("model.query_init = 'heatmap' needs a BEV modality (lidar or "
+                             f"radar) in model.sensors, got {self.sensors!r}; use "
+                             "model.query_init=learned for a camera-only model")
+        if query_heatmap or self.head != "detr":   # the heatmap's top num_queries peaks
             if len(self.heatmap_size) != 2 or min(self.heatmap_size) < 1 or \
                     self.heatmap_size[0] * self.heatmap_size[1] < self.num_queries:
                 raise ValueError(f"model.heatmap_size {self.heatmap_size} must hold at least "

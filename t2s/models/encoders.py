@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from torch import nn
 
+from ..sensors import MODALITIES
 from .backbones import build_camera_encoder
 from .point_encoders import build_lidar_encoder, build_radar_encoder
 from .registry import Registry
@@ -67,3 +68,37 @@ def build_encoders(cfg) -> dict:
     """``{modality: encoder}`` for the modalities of ``cfg.sensors`` (camera, LiDAR, radar
     order, which fixes the order the parameters are drawn in)."""
     return {m: SENSOR_ENCODERS.get(m)(cfg) for m in cfg.modalities}
+
+
+BATCH_KEYS = {"camera": "images", "lidar": "lidar", "radar": "radar"}
+
+
+def present_modalities(modalities, drop=()) -> tuple:
+    """The modalities of a model that run after dropping ``drop`` (modality dropout); a
+    one-line ValueError for an unknown name or when none is left."""
+    drop = set(drop or ())
+    unknown = drop - set(MODALITIES)
+    if unknown:
+        raise ValueError(f"drop: unknown modalities {sorted(unknown)}; use {MODALITIES}")
+    present = tuple(m for m in modalities if m not in drop)
+    if not present:
+        raise ValueError(f"drop={sorted(drop)} removes every modality of {tuple(modalities)}")
+    return present
+
+
+def run_encoders(encoders, batch: dict, present, device) -> dict:
+    """{modality: list of (B, C, H_l, W_l)} of the ``present`` modalities of ``batch``
+    (docs/interfaces.md: ``images`` (B, 3, H, W), ``lidar`` / ``radar`` lists of point
+    tensors), on ``device``."""
+    feats = {}
+    for m in present:
+        key = BATCH_KEYS[m]
+        data = batch.get(key)
+        if data is None:
+            raise ValueError(f"the model uses {m} but batch[{key!r}] is None "
+                             f"(drop it with drop=({m!r},) or build without it)")
+        if m == "camera":
+            feats[m] = encoders[m](data.to(device))
+        else:
+            feats[m] = encoders[m]([p.to(device) for p in data])
+    return feats

@@ -9,13 +9,36 @@
 * auxiliary class branch: logits over ``num_classes`` (the VoD classes), trained on matched
   queries by the criterion; it gives kept boxes a class for the per-class VoD AP
   (``ModelConfig.class_rule = "head"``).
+
+``HEADS`` (``ModelConfig.head``) is the registry of the detection heads a model can end in,
+each a :class:`HeadSpec` (how to build the model, its criterion and what it asks of the
+config): ``detr`` (TSFormer's grounding decoder with these heads, t2s.models.tsformer) and
+``centerpoint`` (a BEV centre-heatmap head, t2s.models.heads_bev).
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import nn
+
+from .registry import Registry
+
+
+@dataclass(frozen=True)
+class HeadSpec:
+    """One entry of ``HEADS``: ``model(model_cfg, text_encoder) -> nn.Module`` (the whole
+    model, with the output layout of docs/interfaces.md), ``criterion(run_cfg) -> nn.Module``
+    (``criterion(outputs, targets, num_targets=None) -> dict`` with ``total``) and
+    ``check(model_cfg)``, raising a one-line ValueError for a config the head cannot take."""
+    model: Callable
+    criterion: Callable
+    check: Callable = lambda cfg: None
+
+
+HEADS = Registry("head")   # detr (t2s.models.tsformer) | centerpoint (t2s.models.heads_bev)
 
 
 def inverse_sigmoid(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:

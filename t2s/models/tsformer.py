@@ -22,8 +22,17 @@ give the reference points and whose features at those cells are added to the que
 (REFERENCE.md section 9); it is trained by a Gaussian focal loss on the referred objects'
 centres.
 
+``text_queries=False`` (the baselines): neither the content term nor the heatmap's FiLM takes
+the text.  ``text_fpn="cross_attention"`` (the paper's rule for language-agnostic
+baselines): every map of every present modality is attended to the text tokens
+(t2s.models.text_fpn) before the heatmap and the samplers read it.  ``build_model`` builds
+the model of ``model.head`` (``HEADS``): TSFormer for ``detr``, CenterPoint
+(t2s.models.heads_bev) for ``centerpoint``.
+
 ``drop`` removes modalities at inference (modality dropout): their encoders do not run and
-the fusion renormalises over the rest.  With ``text_encoder="none"`` every prompt is replaced
+the fusion renormalises over the rest.  ``batch["dropped"]`` (one modality name or None per
+sample: training-time modality dropout) removes one per sample: its features are left out of
+that sample's fusion and heatmap, so each sample is computed as ``drop`` would compute it.  With ``text_encoder="none"`` every prompt is replaced
 by the empty string before encoding, so the prompt cannot reach the model.
 """
 from __future__ import annotations
@@ -32,28 +41,31 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..sensors import MODALITIES
+from . import heads_bev  # noqa: F401  (registers HEADS "centerpoint")
 from .config import ModelConfig
 from .decoder import CrossStage, DecoderLayer, GroundingDecoder
-from .encoders import build_encoders
-from .fusion import FUSIONS, build_fusion
-from .heads import GroundingHeads, inverse_sigmoid, prior_bias
+from .encoders import build_encoders, present_modalities, run_encoders
+from .fusion import FUSIONS, build_fusion, sample_keep
+from .heads import HEADS, GroundingHeads, HeadSpec, inverse_sigmoid, prior_bias
+from .losses import GroundingCriterion, build_criterion
 from .samplers import SAMPLERS, SamplerContext, build_sampler
 from .text import build_text_encoder
+from .text_fpn import build_text_fpn
 
 
 class HeatmapQueryInit(nn.Module):
     """Reference points from the top-k peaks of a text-conditioned BEV heatmap."""
 
     def __init__(self, dim: int, bev_modalities, size, num_queries: int, pc_range,
-                 sigma: float = 1.0):
+                 sigma: float = 1.0, film: bool = True):
         super().__init__()
         self.bev_modalities = tuple(bev_modalities)
         self.size, self.num_queries, self.sigma = tuple(int(s) for s in size), num_queries, sigma
         self.proj = nn.ModuleDict({m: nn.Conv2d(dim, dim, 1) for m in self.bev_modalities})
-        self.film = nn.Linear(dim, 2 * dim)
-        nn.init.zeros_(self.film.weight)
-        nn.init.zeros_(self.film.bias)
+        self.film = nn.Linear(dim, 2 * dim) if film else None   # None: no text (text_queries off)
+        if film:
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
         self.head = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(dim, 1, 1))
         nn.init.constant_(self.head[-1].bias, prior_bias(0.01))
@@ -62,17 +74,27 @@ class HeatmapQueryInit(nn.Module):
         self.register_buffer("pc_range", torch.as_tensor(pc_range, dtype=torch.float32),
                              persistent=False)
 
-    def forward(self, feats: dict, text_global: torch.Tensor):
+    def forward(self, feats: dict, text_global: torch.Tensor, keep: dict | None = None):
+        """``keep`` {modality: (B,) bool}: per-sample drops (the mean of each sample's kept
+        maps, as ``drop`` gives that sample alone)."""
         # proj (1x1 conv) and the resize are both linear and the resize weights of every cell
         # sum to 1, so resizing first gives proj(resize(x)) = resize(proj(x)) on fewer cells
+        names = [m for m in self.bev_modalities if m in feats]
         maps = [self.proj[m](F.interpolate(feats[m][0], size=self.size, mode="bilinear",
-                                           align_corners=False, antialias=True))
-                for m in self.bev_modalities if m in feats]
+                                           align_corners=False, antialias=True)) for m in names]
         if not maps:
             raise ValueError("heatmap query init needs a present BEV modality (lidar or radar)")
-        x = torch.stack(maps).mean(0)                                    # (B, C, H, W)
-        gamma, beta = self.film(text_global).chunk(2, -1)                # (B, C) each
-        x = x * (1 + gamma[..., None, None]) + beta[..., None, None]
+        if keep is None:
+            x = torch.stack(maps).mean(0)                                # (B, C, H, W)
+        else:
+            w = torch.stack([keep[m] for m in names]).to(maps[0])[..., None, None, None]
+            if bool((w.sum(0) == 0).any()):
+                raise ValueError("heatmap query init needs a BEV modality (lidar or radar) "
+                                 "kept in every sample")
+            x = (torch.stack(maps) * w).sum(0) / w.sum(0)
+        if self.film is not None:
+            gamma, beta = self.film(text_global).chunk(2, -1)            # (B, C) each
+            x = x * (1 + gamma[..., None, None]) + beta[..., None, None]
         logit = self.head(x)                                             # (B, 1, H, W)
         heat = logit.detach().sigmoid()
         peaks = heat * (heat == F.max_pool2d(heat, 3, 1, 1)).to(heat)
@@ -111,9 +133,12 @@ class HeatmapQueryInit(nn.Module):
 class TSFormer(nn.Module):
     """See the module docstring.  Parts are built by :func:`build_model` and passed in."""
 
+    sample_drops = True   # honours batch["dropped"] (training-time modality dropout)
+
     def __init__(self, encoders: dict, text_encoder: nn.Module, decoder: GroundingDecoder,
                  dim: int, num_queries: int, pc_range, modalities, text_free: bool = False,
-                 heatmap: HeatmapQueryInit | None = None):
+                 heatmap: HeatmapQueryInit | None = None,
+                 text_fpn: nn.Module | None = None, text_queries: bool = True):
         super().__init__()
         self.modalities = tuple(modalities)
         self.encoders = nn.ModuleDict(encoders)
@@ -121,8 +146,10 @@ class TSFormer(nn.Module):
         self.text_free = text_free
         self.decoder = decoder
         self.heatmap = heatmap
+        self.text_fpn = text_fpn                         # None: the sensor maps take no text
         self.query_embed = nn.Embedding(num_queries, dim)
-        self.text_inject = nn.Linear(dim, dim)           # global text -> every initial query
+        # global text -> every initial query (None with text_queries off: the baselines)
+        self.text_inject = nn.Linear(dim, dim) if text_queries else None
         if heatmap is None:
             self.ref_embed = nn.Parameter(inverse_sigmoid(torch.rand(num_queries, 3)))
         self.register_buffer("pc_range", torch.as_tensor(pc_range, dtype=torch.float32),
@@ -130,31 +157,16 @@ class TSFormer(nn.Module):
 
     def encode(self, batch: dict, present) -> dict:
         """{modality: list of (B, C, H_l, W_l)} for the present modalities."""
-        feats, dev = {}, self.pc_range.device
-        for m in present:
-            key = {"camera": "images", "lidar": "lidar", "radar": "radar"}[m]
-            data = batch.get(key)
-            if data is None:
-                raise ValueError(f"the model uses {m} but batch[{key!r}] is None "
-                                 f"(drop it with drop=({m!r},) or build without it)")
-            if m == "camera":
-                feats[m] = self.encoders[m](data.to(dev))
-            else:
-                feats[m] = self.encoders[m]([p.to(dev) for p in data])
-        return feats
+        return run_encoders(self.encoders, batch, present, self.pc_range.device)
 
     def forward(self, batch: dict, drop=()) -> dict:
-        drop = set(drop or ())
-        unknown = drop - set(MODALITIES)
-        if unknown:
-            raise ValueError(f"drop: unknown modalities {sorted(unknown)}; use {MODALITIES}")
-        present = tuple(m for m in self.modalities if m not in drop)
-        if not present:
-            raise ValueError(f"drop={sorted(drop)} removes every modality of {self.modalities}")
+        present = present_modalities(self.modalities, drop)
         prompts = list(batch["prompts"])
         b = len(prompts)
         text = self.text_encoder([""] * b if self.text_free else prompts)
         feats = self.encode(batch, present)
+        if self.text_fpn is not None:
+            feats = self.text_fpn(feats, text)                              # same layout
         lidar2img = batch.get("lidar2img")
         image_hw = batch.get("image_hw")
         if "camera" in present:
@@ -162,14 +174,18 @@ class TSFormer(nn.Module):
                 image_hw = tuple(batch["images"].shape[-2:])
             image_hw = tuple(int(v) for v in image_hw)
             lidar2img = torch.as_tensor(lidar2img, dtype=torch.float32, device=self.pc_range.device)
+        # per-sample drops of training-time modality dropout (fusion.fuse applies them)
+        keep = sample_keep(self.modalities, present, batch.get("dropped"), self.pc_range.device)
         ctx = SamplerContext(feats=feats, pc_range=self.pc_range, text_global=text.global_,
-                             lidar2img=lidar2img, image_hw=image_hw)
+                             lidar2img=lidar2img, image_hw=image_hw, keep=keep)
 
-        query = self.query_embed.weight[None].expand(b, -1, -1) + \
-            self.text_inject(text.global_)[:, None, :]                       # (B, Nq, C)
+        query = self.query_embed.weight[None].expand(b, -1, -1)             # (B, Nq, C)
+        if self.text_inject is not None:
+            query = query + self.text_inject(text.global_)[:, None, :]
         extras = {"modalities": present}
         if self.heatmap is not None:
-            content, ref, heat = self.heatmap(feats, text.global_)
+            content, ref, heat = self.heatmap(feats, text.global_, None if keep is None else
+                                              dict(zip(self.modalities, keep.unbind(1))))
             query = query + content
             extras["heatmap"] = heat
             if batch.get("targets") is not None:
@@ -212,17 +228,37 @@ def build_decoder(cfg: ModelConfig) -> GroundingDecoder:
     return GroundingDecoder(layers, heads, cfg.dim, cfg.point_range, pre=pre)
 
 
-def build_model(cfg: ModelConfig, text_encoder: nn.Module | None = None) -> TSFormer:
-    """TSFormer from a validated :class:`ModelConfig` (``text_encoder`` overrides the built one)."""
-    cfg.validate()
-    if text_encoder is None:
-        opts = {} if cfg.text_encoder == "none" else dict(cfg.text_options)  # "none" takes none
-        text_encoder = build_text_encoder(cfg.text_encoder, cfg.dim, **opts)
+def build_text(cfg: ModelConfig) -> nn.Module:
+    """The text encoder of ``model.text_encoder`` with its ``model.text_options``."""
+    opts = {} if cfg.text_encoder == "none" else dict(cfg.text_options)  # "none" takes none
+    return build_text_encoder(cfg.text_encoder, cfg.dim, **opts)
+
+
+def build_tsformer(cfg: ModelConfig, text_encoder: nn.Module) -> TSFormer:
+    """TSFormer (``model.head = "detr"``) from a validated config and its text encoder."""
     heatmap = None
     if cfg.query_init == "heatmap":
         heatmap = HeatmapQueryInit(cfg.dim, [m for m in cfg.modalities if m != "camera"],
                                    cfg.heatmap_size, cfg.num_queries, cfg.point_range,
-                                   cfg.heatmap_sigma)
+                                   cfg.heatmap_sigma, film=cfg.text_queries)
     return TSFormer(build_encoders(cfg), text_encoder, build_decoder(cfg), cfg.dim,
                     cfg.num_queries, cfg.point_range, cfg.modalities,
-                    text_free=cfg.text_encoder == "none", heatmap=heatmap)
+                    text_free=cfg.text_encoder == "none", heatmap=heatmap,
+                    text_fpn=build_text_fpn(cfg), text_queries=cfg.text_queries)
+
+
+def tsformer_criterion(run_cfg) -> GroundingCriterion:
+    """Eq. 25-27 of ``train.loss`` plus the heatmap term (``train.heatmap_weight``)."""
+    return build_criterion(run_cfg.train.loss, heatmap_weight=run_cfg.train.heatmap_weight)
+
+
+HEADS.register("detr")(HeadSpec(model=build_tsformer, criterion=tsformer_criterion))
+
+
+def build_model(cfg: ModelConfig, text_encoder: nn.Module | None = None) -> nn.Module:
+    """The model of a validated :class:`ModelConfig`: TSFormer for ``model.head = "detr"``,
+    else the registered head's model (``HEADS``); ``text_encoder`` overrides the built one."""
+    cfg.validate()
+    if text_encoder is None:
+        text_encoder = build_text(cfg)
+    return HEADS.get(cfg.head).model(cfg, text_encoder)
