@@ -25,6 +25,7 @@ from t2s.models.heads_bev import (CenterPointCriterion, CenterPointGrounder, cen
 from t2s.models.samplers import MAFS
 from t2s.models.text import TextFeatures
 from t2s.models.text_fpn import TextFPNCrossAttention
+from t2s.models.tradarnet import GatedGraphFPN, GatedGraphFusion, knn_max
 from t2s.models.tsformer import TSFormer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,6 +121,9 @@ def test_presets_take_lite_or_paper_sizes():
     assert (cp.sensors, cp.head, cp.text_fpn, cp.dim) == \
         ("R5", "centerpoint", "cross_attention", 64)
     assert load_config(BASELINES / "centerpoint_paper.yaml").model.radar_pillar == (0.2, 0.2)
+    tr = load_config(BASELINES / "tradarnet.yaml").model
+    assert (tr.sensors, tr.head, tr.text_fpn) == ("R5", "centerpoint", "gated_graph")
+    assert load_config(BASELINES / "tradarnet_paper.yaml").model.dim == 256
 
 
 # -- FUTR3D -------------------------------------------------------------------------------------
@@ -165,7 +169,8 @@ def test_futr3d_gradients_reach_every_trainable_parameter():
 
 
 # -- CenterPoint --------------------------------------------------------------------------------
-@pytest.mark.parametrize("name,fusion", [("centerpoint", TextFPNCrossAttention)])
+@pytest.mark.parametrize("name,fusion", [("centerpoint", TextFPNCrossAttention),
+                                         ("tradarnet", GatedGraphFPN)])
 def test_bev_heads_shapes_and_criterion_from_build(name, fusion):
     torch.manual_seed(0)
     cfg = baseline_cfg(name)
@@ -229,7 +234,7 @@ def test_centerpoint_targets_decode_back_to_the_boxes():
     assert torch.isfinite(none["total"]) and float(none["box"]) == 0.0
 
 
-@pytest.mark.parametrize("name", ["centerpoint"])
+@pytest.mark.parametrize("name", ["centerpoint", "tradarnet"])
 def test_bev_heads_gradients_reach_every_trainable_parameter(name):
     torch.manual_seed(0)
     cfg = baseline_cfg(name)
@@ -253,11 +258,41 @@ def test_bad_head_configs_name_the_option():
                                           r"\['centerpoint', 'detr'\]"):
         load_config("tiny", ["model.head=centrepoint"])
     with pytest.raises(ConfigError, match=r"model\.text_fpn = 'graph' is not one of "
-                                          r"\['cross_attention', 'none'\]"):
+                                          r"\['cross_attention', 'gated_graph', 'none'\]"):
         load_config("tiny", ["model.text_fpn=graph"])
     with pytest.raises(ConfigError, match=r"model\.heatmap_size \(8, 8\) must hold at least "
                                           r"num_queries \(65\) cells"):
         baseline_cfg("centerpoint", "model.num_queries=65")
+
+
+# -- T-RadarNet's gated graph fusion ------------------------------------------------------------
+def test_knn_max_is_the_maximum_over_the_nearest_keys():
+    g = torch.Generator().manual_seed(0)
+    y, keys = torch.randn(2, 7, 3, generator=g), torch.randn(2, 5, 3, generator=g)
+    got = knn_max(y, keys, 2)
+    for b in range(2):
+        for i in range(7):
+            d = ((keys[b] - y[b, i]) ** 2).sum(-1)
+            near = d.argsort()[:2]
+            torch.testing.assert_close(got[b, i], keys[b, near].amax(0))
+    assert knn_max(y, keys, 50).shape == (2, 7, 3)          # k capped at the keys
+
+
+def test_gated_graph_fusion_keeps_the_map_and_bounds_the_graph():
+    torch.manual_seed(0)
+    ggf = GatedGraphFusion(16, 2, graph_cells=16).eval()
+    x, tokens = torch.randn(2, 16, 10, 12), torch.randn(2, 3, 16)
+    pad = torch.tensor([[False, False, True], [False, False, False]])
+    assert ggf.keys(x.flatten(2).transpose(1, 2), 10, 12).shape[1] <= 16
+    out = ggf(x, tokens, pad)
+    assert out.shape == x.shape and torch.isfinite(out).all()
+    noisy = tokens.clone()
+    noisy[0, 2] = 50.0                                       # a padded token does not matter
+    torch.testing.assert_close(ggf(x, noisy, pad), out)
+    other = tokens.clone()
+    other[1, 0] += 1.0
+    moved = ggf(x, other, pad)
+    assert torch.allclose(moved[0], out[0]) and not torch.allclose(moved[1], out[1])
 
 
 # -- one training step and an evaluation through the engine -------------------------------------
@@ -266,7 +301,8 @@ def root(tmp_path_factory):
     return make_tiny_root(tmp_path_factory.mktemp("baselines") / "root", n_train=4, n_val=2)
 
 
-@pytest.mark.parametrize("name,sensors", [("centerpoint", "R5"), ("futr3d", "C+R5")])
+@pytest.mark.parametrize("name,sensors", [("centerpoint", "R5"), ("tradarnet", "R5"),
+                                          ("futr3d", "C+R5")])
 def test_one_training_step_and_evaluation_through_the_engine(root, tmp_path, name, sensors):
     cfg = baseline_cfg(name, f"data.root={root}", f"model.sensors={sensors}",
                        "train.max_steps=1", "train.eval_at_end=false", "train.deterministic=true")

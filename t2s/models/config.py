@@ -26,14 +26,16 @@ of the same names, so every option has one home and one name:
   (t2s.models.heads), one :class:`t2s.models.heads.HeadSpec` each.
 * ``text_fpn``: ``none`` (TSFormer) | ``cross_attention`` (the paper's text injection for
   language-agnostic baselines: a cross-attention on every FPN level of every present
-  modality), registry ``TEXT_FPNS`` (t2s.models.text_fpn).
+  modality) | ``gated_graph`` (T-RadarNet's Gated Graph Fusion, t2s.models.tradarnet),
+  registry ``TEXT_FPNS`` (t2s.models.text_fpn).
 * ``text_queries``: the global text enters the initial queries (the content term and, with
   ``query_init="heatmap"``, the FiLM of the heatmap), as LRPS's figure draws it; off for the
   baselines, whose text comes through ``text_fpn`` only.
 
 Baseline presets (configs/baselines/): FUTR3D = ``sampler=mafs``, ``fusion=sum``,
 ``text_fpn=cross_attention``, ``text_queries=false``; CenterPoint = ``head=centerpoint``,
-``text_fpn=cross_attention`` on ``sensors=R5``.
+``text_fpn=cross_attention`` on ``sensors=R5``; T-RadarNet = the same with
+``text_fpn=gated_graph``.
 
 Presets: :func:`model_preset` ``"paper"`` (the paper's implementation details) and ``"lite"``
 (sized for steps per minute on 2 CPU cores).
@@ -107,7 +109,7 @@ class ModelConfig:
     class_rule: str = "head"            # head | prompt
     num_classes: int = 13               # len(t2s.data.kitti.VOD_CLASSES)
     head: str = "detr"                  # detr (grounding decoder) | centerpoint (BEV heatmap)
-    text_fpn: str = "none"              # none | cross_attention: text into
+    text_fpn: str = "none"              # none | cross_attention | gated_graph: text into
     #   every FPN level of every present modality (the baselines)
     text_queries: bool = True           # global text into the initial queries (TSFormer)
 

@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from . import heads_bev  # noqa: F401  (registers HEADS "centerpoint")
+from . import heads_bev, tradarnet  # noqa: F401  (register "centerpoint", "gated_graph")
 from .config import ModelConfig
 from .decoder import CrossStage, DecoderLayer, GroundingDecoder
 from .encoders import build_encoders, present_modalities, run_encoders
