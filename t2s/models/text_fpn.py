@@ -15,6 +15,30 @@ Choices where the paper is silent: one layer per (modality, level), not shared (
 differ in scale and the modalities in statistics); post-norm residual like the decoder's
 sub-layers; no positional encoding on the sensor tokens (a "vanilla" layer: each cell attends
 by its content); the heads and dropout of the decoder (``num_heads``, ``dropout``).
+
+FUTR3D (Chen et al., CVPRW 2023; configs/baselines/futr3d.yaml) is TSFormer's decoder with
+``sampler=mafs``, ``fusion=sum``, this module and ``text_queries=false``:
+
+==============================================  ==========================================
+follows FUTR3D                                  deviates (and why)
+==============================================  ==========================================
+query-based modality-agnostic feature sampler   sum fusion (the paper's "MAFS + sum" and
+(MAFS) in every decoder layer: deformable       issue 16); FUTR3D's release concatenates and
+attention on the LiDAR / radar BEV maps,        runs an MLP (``model.fusion=concat_mlp``)
+DETR3D point sampling of the camera FPN
+900 queries, 6 layers, 256 dims, 8 heads,       LiDAR by pillars, not SECOND sparse voxels,
+reference refinement, Hungarian set loss        and TSFormer's loss (BCE referring score +
+                                                L1 + GIoU; FUTR3D's focal loss is
+                                                ``train.loss.cls_loss=focal``): the paper's
+                                                fairness rule (same backbones, schedule)
+text: none (a detector)                         the paper's rule: this cross-attention;
+                                                no text in the initial queries
+learned queries                                 the paper preset keeps them; the lite preset
+                                                shares TSFormer-lite's query heatmap, without
+                                                its FiLM (it sees the text-attended maps)
+radar-only mode returns the image branch, CPU   fixed (REFERENCE.md section 5)
+deformable attention raises NameError
+==============================================  ==========================================
 """
 from __future__ import annotations
 
