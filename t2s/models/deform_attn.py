@@ -131,8 +131,8 @@ class _Sample(torch.autograd.Function):
                 inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
                 idx.append(torch.where(inside, cy * w + cx, 0).long())
                 wts.append(wgt * inside.to(wgt))
-            idx, wts = torch.cat(idx, 1), torch.cat(wts, 1)              # (B, 4n)
-            vals = grad.reshape(b, c, n).repeat(1, 1, 4) * wts[:, None, :].to(grad.dtype)
+            idx, wts = torch.cat(idx, 1), torch.cat(wts, 1)              # (B, 4n), corner-major
+            vals = (grad.reshape(b, c, 1, n) * wts.view(b, 1, 4, n).to(grad.dtype)).view(b, c, 4 * n)
             if ctx.acc.buf is None:
                 ctx.acc.buf = torch.zeros_like(m, memory_format=torch.contiguous_format)
             ctx.acc.buf.view(b, c, h * w).scatter_add_(2, idx[:, None, :].expand(b, c, -1), vals)

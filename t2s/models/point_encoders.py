@@ -188,9 +188,9 @@ class _SegmentMax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         values, index, counts, out = ctx.saved_tensors
-        hit = values == out.index_select(0, index)                       # (N, C) ties
-        ties = grad.new_zeros(grad.shape).index_add_(0, index, hit.to(grad.dtype))  # exact counts
-        return (grad / ties).index_select(0, index) * hit, None, None
+        hit = (values == out.index_select(0, index)).to(grad.dtype)      # (N, C) ties, 0/1
+        ties = grad.new_zeros(grad.shape).index_add_(0, index, hit)      # exact counts
+        return hit.mul_((grad / ties).index_select(0, index)), None, None
 
 
 class _PointBatchNorm(nn.BatchNorm1d):
