@@ -4,7 +4,10 @@ Pipeline of both encoders: points -> :func:`voxelize` (grid cell of every point 
 arithmetic, one stable sort of the linear cell ids, cell index of every point by a cumulative
 sum over cell starts, per-cell sums/maxima with ``index_add_`` / ``scatter_reduce``; no Python
 loop over points) -> :class:`PillarFeatureNet` (a PointNet per pillar, max over its points)
--> :class:`PillarScatter` (dense BEV canvas) -> 2D CNN.
+-> :class:`PillarScatter` (dense BEV canvas) -> 2D CNN.  The encoders never build the canvas:
+the first convolution after it is computed from the pillars (:func:`sparse_conv2d`, equal to
+the dense convolution of the canvas), the CNNs run in channels-last memory and the maps leave
+in contiguous NCHW.
 
 BEV convention (docs/interfaces.md): maps index ``[b, c, iy, ix]``, ``ix`` along LiDAR +x
 from ``x_min``, ``iy`` along LiDAR +y from ``y_min``; so a reference point normalised to the
