@@ -30,7 +30,7 @@ import math
 import torch
 from torch import nn
 
-from .fusion import FFN
+from .fusion import FFN, fuse
 from .heads import GroundingHeads, decode_relative
 
 
@@ -53,7 +53,7 @@ class CrossStage(nn.Module):
 
     def forward(self, query, pos, ref, ctx, text):
         outs, sinfo = self.sampler(query + pos, ref, ctx)               # {m: (B, Nq, C)}
-        fused, finfo = self.fusion(outs, text, query)                    # (B, Nq, C)
+        fused, finfo = fuse(self.fusion, outs, text, query, getattr(ctx, "keep", None))
         return self.norm(query + self.drop(fused)), sinfo, finfo
 
 

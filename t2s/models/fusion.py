@@ -20,8 +20,14 @@ fields of the model config, passed to :class:`SPMA` under the same names: ``gate
 (sample | uniform | per_query), ``topk`` (0 = off), ``topk_mode`` (exclude | literal),
 ``text_ca`` and ``text_ca_residual``.  The fusion string holds only the name; the spelling
 ``spma:gate=uniform`` of earlier versions is an error naming the fields to set instead.
+
+Per-sample modality drops (training-time modality dropout, ``train.modality_dropout``):
+:func:`fuse` calls a fusion on each group of samples that share their present modalities, so
+every sample is fused exactly as ``model(batch, drop=...)`` would fuse it alone.
 """
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import torch
 from torch import nn
@@ -31,7 +37,7 @@ from .text import masked_mean
 
 FUSIONS = Registry("fusion")
 GATES = ("sample", "uniform", "per_query")
-TOPK_MODES = ("exclude", "literal")
+TOPK_MODES = ("exclude", "literal", "straight_through")
 SPMA_OPTIONS = ("gate", "topk", "topk_mode", "text_ca", "text_ca_residual")
 
 
@@ -103,6 +109,13 @@ class SPMA(_Fusion):
       exp(0) / sum -- more than a kept modality with a negative logit.  That form neither
       sparsifies nor lets the gate learn about masked modalities (their gradient is 0); we keep
       it as an option for the ablation, and default to the form that does what the text says.
+      ``"straight_through"``: the weights of ``exclude`` in the forward pass, the gradient of
+      the dense softmax over the present modalities in the backward pass, so an excluded
+      modality's logit still learns and Top-K cannot lock it out.
+    * Dense warm-up (``model.topk_warmup_steps``): while :attr:`dense_topk` is set (by
+      :func:`set_topk_warmup`, which the trainer calls before each of the first steps), a
+      module in training mode skips the Top-K and uses the dense softmax, so every gate logit
+      gets a gradient before the mask starts to pick; evaluation always applies the Top-K.
     * ``text_ca_residual=True`` (default): F_c = F_s + MHA(F_s, T, T), the usual attention
       sub-layer.  Read letter by letter, Eq. 15 has no residual, and the sampled sensor
       features would then reach the output only through the attention weights over the
@@ -124,6 +137,7 @@ class SPMA(_Fusion):
         if isinstance(topk, bool) or not isinstance(topk, int) or topk < 0:
             raise ValueError(f"SPMA: topk must be 0 (off) or a positive K, got {topk!r}")
         self.gate, self.topk, self.topk_mode = gate, topk, topk_mode
+        self.dense_topk = False             # the Top-K warm-up (training mode only)
         self.text_ca, self.text_ca_residual = bool(text_ca), bool(text_ca_residual)
         if gate != "uniform":
             self.phi_g = nn.Linear(dim, dim)                                  # Eq. 8
@@ -149,15 +163,18 @@ class SPMA(_Fusion):
         """alpha of Eq. 10-11 from logits z (..., M) and the present mask (M,)."""
         neg = torch.finfo(z.dtype).min
         z = z.masked_fill(~present, neg)                                     # absent: excluded
-        if self.topk:
-            k = min(int(self.topk), int(present.sum()))
-            keep = torch.zeros_like(z, dtype=torch.bool).scatter_(
-                -1, z.topk(k, dim=-1).indices, True)                         # m_topk
-            if self.topk_mode == "literal":
-                z = torch.where(keep | ~present, z, torch.zeros_like(z))     # z * m  (Eq. 10)
-            else:
-                z = z.masked_fill(~keep, neg)
-        return z.softmax(-1)                                                 # Eq. 11
+        if not self.topk or (self.training and self.dense_topk):
+            return z.softmax(-1)                                             # Eq. 11, dense
+        k = min(int(self.topk), int(present.sum()))
+        keep = torch.zeros_like(z, dtype=torch.bool).scatter_(
+            -1, z.topk(k, dim=-1).indices, True)                             # m_topk
+        if self.topk_mode == "literal":
+            return torch.where(keep | ~present, z, torch.zeros_like(z)).softmax(-1)  # Eq. 10
+        sparse = z.masked_fill(~keep, neg).softmax(-1)                       # Eq. 10-11
+        if self.topk_mode == "straight_through":
+            dense = z.softmax(-1)
+            return sparse + (dense - dense.detach())                         # dense gradient
+        return sparse
 
     def forward(self, outs, text, query):
         present_names = _present(outs, self.modalities)
@@ -276,6 +293,69 @@ class SEFusion(_Fusion):
         mask = _present_mask(outs, self.modalities, o.device).to(o).view(1, 1, m, 1)
         out = (g * o * mask).sum(2) * (m / len(present))
         return out, {"gates": (g[:, 0] * mask[:, 0]).mean(-1)}
+
+
+def set_topk_warmup(model: nn.Module, step: int, warmup_steps: int) -> None:
+    """SPMA's dense Top-K warm-up (``model.topk_warmup_steps``): every SPMA module of
+    ``model`` uses the dense softmax while ``step < warmup_steps`` (in training mode)."""
+    dense = int(step) < int(warmup_steps)
+    for m in model.modules():
+        if isinstance(m, SPMA):
+            m.dense_topk = dense
+
+
+def sample_keep(modalities, present, dropped, device=None) -> torch.Tensor | None:
+    """(B, M) bool over ``modalities``: the ``present`` ones minus each sample's ``dropped``
+    one (``batch["dropped"]``: a modality name or None per sample); None when no sample of
+    the batch drops one of the present modalities."""
+    if not dropped:
+        return None
+    unknown = sorted({d for d in dropped if d is not None and d not in modalities})
+    if unknown:
+        raise ValueError(f"batch['dropped'] names {unknown}, not among {list(modalities)}")
+    if not any(d in present for d in dropped if d is not None):
+        return None
+    rows = [[m in present and m != d for m in modalities] for d in dropped]
+    keep = torch.tensor(rows, dtype=torch.bool, device=device)
+    empty = [b for b, row in enumerate(rows) if not any(row)]
+    if empty:
+        raise ValueError(f"batch['dropped'] removes every present modality of samples {empty}")
+    return keep
+
+
+def _take_text(text, rows: torch.Tensor):
+    """The text features of the samples ``rows`` (tokens, pad mask, global vector)."""
+    return SimpleNamespace(tokens=text.tokens[rows], global_=text.global_[rows],
+                           pad_mask=None if text.pad_mask is None else text.pad_mask[rows])
+
+
+def fuse(fusion: nn.Module, outs: dict, text, query: torch.Tensor, keep=None):
+    """``fusion(outs, text, query)`` where ``keep`` (B, M) bool over ``fusion.modalities``
+    (or None) drops modalities per sample: the samples are grouped by the modalities they keep
+    and each group is fused alone, as ``drop`` would fuse it; the outputs (and gates, (B, M)
+    with 0 for a dropped modality) are put back in batch order."""
+    names = list(outs)
+    cols = [fusion.modalities.index(m) for m in names]
+    if keep is None or bool(keep[:, cols].all()):
+        return fusion(outs, text, query)
+    groups: dict = {}
+    for b, row in enumerate(keep[:, cols].tolist()):
+        groups.setdefault(tuple(m for m, k in zip(names, row) if k), []).append(b)
+    if () in groups:
+        raise ValueError(f"samples {groups[()]} keep none of the modalities {names}")
+    parts, infos, order = [], [], []
+    for kept, rows in groups.items():
+        ix = torch.tensor(rows, device=query.device)
+        f, info = fusion({m: outs[m][ix] for m in kept}, _take_text(text, ix), query[ix])
+        parts.append(f)
+        infos.append(info)
+        order += rows
+    inverse = torch.argsort(torch.tensor(order, device=query.device))
+    info = {}
+    for key in ("gates", "gates_per_query"):
+        vals = [i.get(key) for i in infos]
+        info[key] = None if any(v is None for v in vals) else torch.cat(vals)[inverse]
+    return torch.cat(parts)[inverse], info
 
 
 #: the options once written in the fusion string -> the model field that holds each now

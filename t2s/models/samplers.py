@@ -51,6 +51,8 @@ class SamplerContext:
     text_global: torch.Tensor | None = None   # (B, C) global text feature t of Eq. 1
     lidar2img: torch.Tensor | None = None     # (B, 4, 4) LiDAR -> pixel
     image_hw: tuple | None = None             # (H, W) of the (padded) input image
+    keep: torch.Tensor | None = None          # (B, M) bool over the model's modalities: the
+    #   per-sample drops of training-time modality dropout, applied by the fusion (fusion.fuse)
     cache: dict = field(default_factory=dict)  # per-forward scratch (flattened maps)
 
     def tapped(self, modality: str):
