@@ -72,11 +72,18 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     grad_clip: float = 35.0             # max gradient norm; 0 disables
-    scheduler: str = "cosine"           # cosine | step | constant (per optimisation step)
+    scheduler: str = "cosine"           # cosine | step | constant; the horizon is the budget:
+    #   max_steps when set, else time_budget_s when set (the lr follows the share of the training
+    #   time spent), else epochs; cosine reaches its floor (0.001 * lr) at the budget's last step
     warmup_steps: int = 0               # linear warm-up from 0.001 * lr
     step_milestones: tuple = ()         # fractions of the run for the `step` scheduler
     max_steps: int = 0                  # 0 = epochs * steps per epoch; else stop after this many
     time_budget_s: float = 0.0          # 0 = none; else stop (and checkpoint) after this wall time
+    ema_decay: float = 0.0              # 0 = off; else an exponential moving average of the
+    #   weights (decay min(ema_decay, (1 + n) / (10 + n)) at update n), which evaluation and
+    #   the checkpoint's model use (t2s.engine.ema)
+    modality_dropout: float = 0.0       # probability that a training sample loses one of its
+    #   modalities (never all of them; drawn from (seed, epoch, index); t2s.data.dataset)
     seed: int = 0
     deterministic: bool = False         # torch.use_deterministic_algorithms + 1 thread
     num_threads: int = 0                # 0 = torch default
@@ -170,6 +177,12 @@ class Config:
                               f"{self.data.flip_side_prompts!r}")
         if self.data.repeat < 1:
             raise ConfigError(f"{source}: data.repeat must be >= 1, got {self.data.repeat}")
+        if not 0.0 <= self.train.ema_decay < 1.0:
+            raise ConfigError(f"{source}: train.ema_decay must be in [0, 1) (0 = off), got "
+                              f"{self.train.ema_decay}")
+        if not 0.0 <= self.train.modality_dropout <= 1.0:
+            raise ConfigError(f"{source}: train.modality_dropout must be in [0, 1], got "
+                              f"{self.train.modality_dropout}")
         if self.train.scheduler not in ("cosine", "step", "constant"):
             raise ConfigError(f"{source}: train.scheduler must be cosine, step or constant, "
                               f"got {self.train.scheduler!r}")

@@ -26,6 +26,14 @@ Conventions and choices
   ("the car that left"), or with ``side_prompts="skip"`` (``data.flip_side_prompts``) any
   prompt naming a side, leaves its sample unflipped (``"flipped": False``); the random draw
   is made all the same, so the other samples' augmentation does not change.
+* Training-time modality dropout (``train.modality_dropout = p``): a training sample loses
+  one of its modalities with probability ``p``, drawn uniformly among those that may go
+  (never the last one, nor the last BEV modality of a model whose queries come from the
+  heatmap: :func:`droppable_modalities`), from a stream of its own,
+  ``default_rng([seed, epoch, index, DROP_STREAM])``, so it is reproducible and leaves the
+  flip and the subsampling as they were.  The data stays in the sample; ``sample["dropped"]``
+  names the modality and the model leaves it out of that sample's fusion and heatmap
+  (``batch["dropped"]``, one name or None a sample; present only when a sample lost one).
 """
 from __future__ import annotations
 
@@ -49,6 +57,7 @@ from .vod import VoDRoot
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 CLASS_INDEX = {c: i for i, c in enumerate(VOD_CLASSES)}
+DROP_STREAM = 1   # the modality-dropout draws: default_rng([seed, epoch, index, DROP_STREAM])
 
 
 # -- pure transforms (numpy) --------------------------------------------------------------------
@@ -198,7 +207,8 @@ class GroundingDataset(Dataset):
                  point_range=(0.0, -25.6, -3.0, 51.2, 25.6, 2.0), image_scale: float = 1.0,
                  train: bool = False, flip_prob: float = 0.5, range_filter: bool = True,
                  max_lidar_points: int = 0, seed: int = 0, vod_root=None,
-                 side_prompts: str = "rewrite", cache_dir=None):
+                 side_prompts: str = "rewrite", cache_dir=None, modality_dropout: float = 0.0,
+                 droppable=None):
         if side_prompts not in SIDE_PROMPT_MODES:
             raise ValueError(f"data.flip_side_prompts must be one of "
                              f"{', '.join(SIDE_PROMPT_MODES)}, got {side_prompts!r}")
@@ -223,6 +233,12 @@ class GroundingDataset(Dataset):
         self.max_lidar_points = int(max_lidar_points)
         self.seed = int(seed)
         self.epoch = 0
+        if not 0.0 <= float(modality_dropout) <= 1.0:
+            raise ValueError(f"train.modality_dropout must be in [0, 1], got {modality_dropout}")
+        self.modality_dropout = float(modality_dropout) if train else 0.0
+        may_go = self.modalities if droppable is None else droppable
+        self.droppable = (tuple(m for m in self.modalities if m in may_go)
+                          if len(self.modalities) > 1 else ())
         self.cache = (SampleCache(cache_dir, self.root, self.modalities, self.point_range,
                                   self.image_scale, self.range_filter) if cache_dir else None)
 
@@ -248,16 +264,33 @@ class GroundingDataset(Dataset):
                 self.image_scale, self.range_filter))
         rng = self.rng(index)                # the same draws as item(): flip, then subsample
         flip = self.flip_prob > 0 and rng.random() < self.flip_prob
-        return finish_sample(prepared, flip, self.max_lidar_points, rng, self.side_prompts)
+        return self._drop(finish_sample(prepared, flip, self.max_lidar_points, rng,
+                                        self.side_prompts), index)
 
     def item(self, index: int) -> tuple:
         """``(Frame, sample dict)`` of ``index`` (evaluation keeps the frame for its records)."""
         frame = self.root.frame(self.ids[index % len(self.ids)], split=self.split)
         rng = self.rng(index)
         flip = self.flip_prob > 0 and rng.random() < self.flip_prob
-        return frame, make_sample(frame, self.modalities, self.point_range, self.image_scale,
-                                  flip, self.range_filter, self.max_lidar_points, rng,
-                                  side_prompts=self.side_prompts)
+        return frame, self._drop(make_sample(frame, self.modalities, self.point_range,
+                                             self.image_scale, flip, self.range_filter,
+                                             self.max_lidar_points, rng,
+                                             side_prompts=self.side_prompts), index)
+
+    def dropped_modality(self, index: int) -> str | None:
+        """The modality sample ``index`` loses this epoch (training-time modality dropout),
+        or None."""
+        if not (self.modality_dropout > 0 and self.droppable):
+            return None
+        rng = np.random.default_rng([self.seed, self.epoch, int(index), DROP_STREAM])
+        if rng.random() >= self.modality_dropout:
+            return None
+        return self.droppable[int(rng.integers(len(self.droppable)))]
+
+    def _drop(self, sample: dict, index: int) -> dict:
+        if self.modality_dropout > 0:
+            sample["dropped"] = self.dropped_modality(index)
+        return sample
 
 
 def make_sample(frame, modalities, point_range, image_scale=1.0, flip=False,
@@ -518,7 +551,10 @@ def collate(samples: list) -> dict:
         vals = [s[key] for s in samples]
         return None if all(v is None for v in vals) else vals
 
+    dropped = [s.get("dropped") for s in samples]
+    extra = {"dropped": dropped} if any(d is not None for d in dropped) else {}
     return {
+        **extra,
         "images": batch_images,
         "lidar2img": torch.stack([s["lidar2img"] for s in samples]),  # (B, 4, 4)
         "image_hw": image_hw,
@@ -539,6 +575,16 @@ def cache_folder(data_cfg) -> Path | None:
     return folder if folder.is_absolute() else Path(data_cfg.root) / folder
 
 
+def droppable_modalities(model_cfg) -> tuple:
+    """The modalities training-time dropout may remove from a sample: any but the last BEV
+    one (lidar or radar) of a model whose queries come from the BEV heatmap."""
+    mods = tuple(model_cfg.modalities)
+    bev = [m for m in mods if m != "camera"]
+    if getattr(model_cfg, "query_init", "") == "heatmap" and len(bev) == 1:
+        return tuple(m for m in mods if m not in bev)
+    return mods
+
+
 def build_dataset(cfg, split: str, train: bool, seed: int = 0):
     """GroundingDataset (wrapped in RepeatDataset for training) from a top-level ``Config``
     (its ``data`` section, and the model's sensor set and point range)."""
@@ -549,7 +595,9 @@ def build_dataset(cfg, split: str, train: bool, seed: int = 0):
                           range_filter=data_cfg.range_filter,
                           max_lidar_points=data_cfg.max_lidar_points, seed=seed,
                           side_prompts=data_cfg.flip_side_prompts,
-                          cache_dir=cache_folder(data_cfg))
+                          cache_dir=cache_folder(data_cfg),
+                          modality_dropout=cfg.train.modality_dropout if train else 0.0,
+                          droppable=droppable_modalities(cfg.model))
     if train and data_cfg.repeat > 1:
         return RepeatDataset(ds, data_cfg.repeat)
     return ds

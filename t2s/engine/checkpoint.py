@@ -10,6 +10,10 @@ loads with ``torch.load(weights_only=True)``, which never runs pickled code)::
      "rng": {"torch": ByteTensor, "cuda": [ByteTensor] , "numpy": {...}, "python": [...]},
      "config": Config.to_dict(), "extra": {...}}
 
+With weight averaging on (``train.ema_decay``, t2s.engine.ema) ``model`` holds the averaged
+weights (what evaluation loads), ``train_model`` the optimiser's own weights and ``ema``
+``{"decay": float, "updates": int}``; a resume restores both.
+
 Writes go to a temporary file in the same folder, are flushed and fsynced, then renamed over
 the target (``os.replace`` is atomic on POSIX), so a crash mid-write leaves the previous
 checkpoint intact.
@@ -73,12 +77,16 @@ def set_rng_state(state: dict) -> None:
 
 def save_checkpoint(path, *, model, optimizer=None, scheduler=None, step=0, epoch=0,
                     batch_in_epoch=0, train_time_s=0.0, sampler=None, config=None,
-                    extra=None, rng=None) -> Path:
-    """Write a checkpoint atomically (temp file + fsync + rename). Returns the path."""
+                    extra=None, rng=None, ema=None) -> Path:
+    """Write a checkpoint atomically (temp file + fsync + rename). Returns the path.
+
+    ``ema`` (a :class:`t2s.engine.ema.ModelEMA`): its weights become ``model``, ``model``'s
+    own go to ``train_model``."""
     path = Path(path)
+    weights = _cpu_state(model)
     state = {
         "format": FORMAT, "version": VERSION,
-        "model": {k: v.detach().cpu() for k, v in unwrap(model).state_dict().items()},
+        "model": weights if ema is None else _cpu_state(ema.model),
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
         "step": int(step), "epoch": int(epoch), "batch_in_epoch": int(batch_in_epoch),
@@ -88,7 +96,13 @@ def save_checkpoint(path, *, model, optimizer=None, scheduler=None, step=0, epoc
         "config": config if config is not None else {},
         "extra": dict(extra or {}),
     }
+    if ema is not None:
+        state["train_model"], state["ema"] = weights, ema.state()
     return atomic_write(path, lambda f: torch.save(state, f))
+
+
+def _cpu_state(model) -> dict:
+    return {k: v.detach().cpu() for k, v in unwrap(model).state_dict().items()}
 
 
 def resolve_checkpoint(path) -> Path:
@@ -140,10 +154,15 @@ def unwrap(model):
         model, torch.nn.parallel.DistributedDataParallel) else model
 
 
-def load_model_state(model, state: dict) -> None:
-    """Strict load with an error listing missing / unexpected / mis-shaped keys."""
+def load_model_state(model, state: dict, key: str = "model") -> None:
+    """Strict load of ``state[key]`` (``model``: the weights to evaluate; ``train_model``: the
+    optimiser's, present with weight averaging) with an error listing missing / unexpected /
+    mis-shaped keys."""
     target = unwrap(model)
-    theirs = state["model"]
+    if key not in state:
+        raise CheckpointError(f"{state.get('path', '<checkpoint>')}: checkpoint lacks the "
+                              f"'{key}' entry")
+    theirs = state[key]
     parts = state_dict_mismatch(target.state_dict(), theirs, label="checkpoint")
     if parts:
         raise CheckpointError(f"{state.get('path', '<checkpoint>')}: checkpoint does not match "

@@ -9,6 +9,17 @@ The loop
     :meth:`~Trainer.save_checkpoint` every ``ckpt_every`` steps, :meth:`~Trainer.evaluate`
     every ``eval_every`` steps / ``eval_every_s`` seconds), a last checkpoint and evaluation.
 
+Budgets, schedule and averaging (the experiment protocol)
+    A run stops at ``train.max_steps`` (the unit of comparison between arms), else at
+    ``time_budget_s``, else after ``epochs``; the summary and the log record the steps and the
+    training time (``train_time_s``) together.  The learning rate decays over that budget
+    (:func:`lr_horizon`): by step with ``max_steps`` (cosine reaches its floor, 0.001 x lr, at
+    the last step), by the share of the time budget spent when time is the budget.  With
+    ``train.ema_decay`` an average of the weights (:mod:`t2s.engine.ema`) is what every
+    evaluation and the checkpoint's ``model`` use; the checkpoint keeps both, so a resume
+    continues the average.  During the first ``model.topk_warmup_steps`` steps SPMA uses the
+    dense softmax instead of its Top-K (t2s.models.fusion.set_topk_warmup).
+
 Exact resume
     The data order of epoch ``e`` is ``DistributedSampler(seed=train.seed).set_epoch(e)``
     (also with one process: ``num_replicas=1``), augmentation draws come from
@@ -54,13 +65,15 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
-from ..config import Config
+from ..config import Config, ConfigError
 from ..data.dataset import build_dataset, collate
 from ..io import atomic_write_text
 from ..models import build
+from ..models.fusion import set_topk_warmup
 from .checkpoint import (check_resume_config, load_checkpoint, load_model_state, rng_state,
                          save_checkpoint, set_rng_state)
 from .device import to_device
+from .ema import ModelEMA
 from .infer import evaluate_model
 
 
@@ -166,26 +179,46 @@ def build_optimizer(model: torch.nn.Module, tcfg) -> torch.optim.Optimizer:
                              fused=fused or None)
 
 
-def lr_factor(step: int, total: int, scheduler: str, warmup: int, milestones=()) -> float:
-    """Multiplier of the base lr at optimisation step ``step`` (0-based) of ``total``."""
-    if warmup and step < warmup:
-        return 1e-3 + (1 - 1e-3) * step / warmup
+LR_FLOOR = 1e-3   # the schedules' smallest multiplier of the base lr (warm-up start, cosine end)
+
+
+def lr_horizon(tcfg) -> str:
+    """What the schedule decays over: ``"steps"`` (``train.max_steps``, or ``epochs`` x steps
+    per epoch when no budget is set) or ``"time"`` (``train.time_budget_s`` without
+    ``max_steps``: the lr follows the share of the training time spent)."""
+    return "time" if tcfg.max_steps <= 0 and tcfg.time_budget_s > 0 else "steps"
+
+
+def schedule_factor(progress: float, scheduler: str, milestones=()) -> float:
+    """The schedule after warm-up at ``progress`` (clipped to [0, 1]) of its horizon: cosine
+    from 1 to LR_FLOOR, ``step`` x0.1 at each milestone fraction, ``constant`` 1."""
+    t = min(1.0, max(0.0, float(progress)))
     if scheduler == "constant":
         return 1.0
     if scheduler == "cosine":
-        span = max(1, total - warmup)
-        t = min(1.0, (step - warmup) / span)
-        return 1e-3 + (1 - 1e-3) * 0.5 * (1 + math.cos(math.pi * t))
+        return LR_FLOOR + (1 - LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * t))
     if scheduler == "step":
-        return 0.1 ** sum(step >= m * total for m in milestones)
+        return 0.1 ** sum(t >= m for m in milestones)
     raise ValueError(f"unknown train.scheduler {scheduler!r} (cosine | step | constant)")
 
 
+def lr_factor(step: int, total: int, scheduler: str, warmup: int, milestones=()) -> float:
+    """Multiplier of the base lr at optimisation step ``step`` (0-based) of ``total``: a linear
+    warm-up from LR_FLOOR over ``warmup`` steps, then :func:`schedule_factor` over the steps
+    left, so that the last step (``total - 1``) gets the cosine's floor."""
+    if warmup and step < warmup:
+        return LR_FLOOR + (1 - LR_FLOOR) * step / warmup
+    return schedule_factor((step - warmup) / max(1, total - 1 - warmup), scheduler, milestones)
+
+
 def build_scheduler(optimizer, tcfg, total_steps: int):
+    """LambdaLR of :func:`lr_factor`; with the ``time`` horizon (:func:`lr_horizon`) only the
+    warm-up (the trainer sets the decay from the time spent, :meth:`Trainer.set_lr`)."""
+    scheduler = tcfg.scheduler if lr_horizon(tcfg) == "steps" else "constant"
+
     def fn(step):  # a plain closure: LambdaLR keeps no state for it (weights_only safe)
-        return lr_factor(step, total_steps, tcfg.scheduler, tcfg.warmup_steps,
-                         tcfg.step_milestones)
-    lr_factor(0, total_steps, tcfg.scheduler, 0, tcfg.step_milestones)  # validate the name
+        return lr_factor(step, total_steps, scheduler, tcfg.warmup_steps, tcfg.step_milestones)
+    schedule_factor(0.0, tcfg.scheduler, tcfg.step_milestones)  # validate the name
     return torch.optim.lr_scheduler.LambdaLR(optimizer, fn)
 
 
@@ -371,8 +404,8 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
     with StopSignals(Path(out_dir) / "checkpoint") as signals:
         trainer = Trainer(cfg, out_dir, resume, signals, evaluate_fn)
         summary = trainer.run(progress)
-        if keep_model:
-            summary["model"] = trainer.model
+        if keep_model:   # the averaged weights when train.ema_decay is on (what was evaluated)
+            summary["model"] = trainer.eval_model
         return summary
 
 
@@ -443,13 +476,31 @@ class Trainer:
         per_epoch = len(self.sampler) // tcfg.batch_size
         self.drop_last, self.per_epoch = per_epoch > 0, max(1, per_epoch)
         self.total = tcfg.max_steps if tcfg.max_steps > 0 else tcfg.epochs * self.per_epoch
+        self.horizon = lr_horizon(tcfg)
         self.scheduler = build_scheduler(self.optimizer, tcfg, self.total)
         self.loader_gen = torch.Generator()
         self.loader_gen.manual_seed(tcfg.seed)
+        self.ema = ModelEMA(self.model, tcfg.ema_decay) if tcfg.ema_decay > 0 else None
+        self.topk_warmup = int(getattr(self.cfg.model, "topk_warmup_steps", 0) or 0)
+        if tcfg.modality_dropout > 0 and not getattr(self.model, "sample_drops", False):
+            raise ConfigError(f"train.modality_dropout={tcfg.modality_dropout:g}: the model of "
+                             f"model.head={getattr(self.cfg.model, 'head', '?')!r} does not take "
+                             f"per-sample modality drops; set train.modality_dropout=0")
+
+    @property
+    def eval_model(self) -> torch.nn.Module:
+        """The weights evaluated and saved as the checkpoint's model: the average (EMA) when
+        ``train.ema_decay`` is on, else the trained model itself."""
+        return self.ema.model if self.ema is not None else self.model
 
     def _restore(self, state: dict) -> None:
-        """Weights, optimiser, schedule, position and the RNGs of this rank from a checkpoint."""
-        load_model_state(self.model, state)
+        """Weights (and their average), optimiser, schedule, position and the RNGs of this
+        rank from a checkpoint."""
+        if self.ema is not None:
+            load_model_state(self.model, state, "train_model")
+            self.ema.load(state["model"], state.get("ema") or {})
+        else:
+            load_model_state(self.model, state)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.epoch = int(state["step"]), int(state["epoch"])
@@ -470,6 +521,7 @@ class Trainer:
         params = list(self.model.parameters())
         self.log.write(event="start", step=0, world=self.dist.world,
                        device=str(self.dist.device), total_steps=self.total,
+                       lr_horizon=self.horizon, ema_decay=self.tcfg.ema_decay,
                        steps_per_epoch=self.per_epoch, parameters=sum(p.numel() for p in params),
                        trainable=sum(p.numel() for p in params if p.requires_grad))
 
@@ -477,7 +529,7 @@ class Trainer:
     def run(self, progress: bool = True) -> dict:
         """Train to the end (or a stop signal), checkpoint, evaluate; the summary."""
         tcfg, dist = self.tcfg, self.dist
-        bar = None
+        bar, t_run = None, time.perf_counter()
         if progress and dist.main:
             from tqdm.auto import tqdm
             bar = tqdm(total=self.total, initial=self.step, desc="train", dynamic_ncols=True)
@@ -496,8 +548,11 @@ class Trainer:
             self.evaluate()
         if self.signals.requested(dist):
             raise self.signals.interrupted()
-        summary = {"step": self.step, "epoch": self.epoch,
-                   "train_time_s": round(self.train_time, 3), "losses": self.last,
+        # train_time_s: the steps and their data loading over the whole run (resumes included);
+        # wall_s: this process's run, evaluations and checkpoints included
+        summary = {"step": self.step, "epoch": self.epoch, "total_steps": self.total,
+                   "train_time_s": round(self.train_time, 3),
+                   "wall_s": round(time.perf_counter() - t_run, 3), "losses": self.last,
                    "world": dist.world, "rank": dist.rank}
         self.log.write(event="end", **summary)
         if dist.enabled:
@@ -560,6 +615,8 @@ class Trainer:
         process), backward, clipping, AdamW, schedule -> (losses, grad norm, lr, seconds)."""
         t0 = time.perf_counter()
         batch = to_device(batch, self.dist.device)
+        if self.topk_warmup:   # SPMA's dense softmax for the first model.topk_warmup_steps
+            set_topk_warmup(self.model, self.step, self.topk_warmup)
         outputs = self.net(batch)
         losses = self.criterion(outputs, batch["targets"],
                                 num_targets=global_num_targets(batch["targets"], self.dist))
@@ -568,12 +625,25 @@ class Trainer:
         clip = self.tcfg.grad_clip
         grad_norm = (torch.nn.utils.clip_grad_norm_(self.model.parameters(), clip)
                      if clip > 0 else torch.tensor(float("nan")))
+        lr = self.set_lr()
         self.optimizer.step()
-        lr = self.optimizer.param_groups[0]["lr"]
+        if self.ema is not None:
+            self.ema.update(self.model)
         self.scheduler.step()
         self.step += 1
         self.signals.step = self.step
         return losses, grad_norm, lr, time.perf_counter() - t0
+
+    def set_lr(self) -> float:
+        """The learning rate of the step about to be taken: the scheduler's (steps horizon, and
+        the warm-up), or the schedule at the share of ``time_budget_s`` spent (time horizon)."""
+        tcfg = self.tcfg
+        if self.horizon == "time" and self.step >= tcfg.warmup_steps:
+            f = schedule_factor(self.train_time / tcfg.time_budget_s, tcfg.scheduler,
+                                tcfg.step_milestones)
+            for group in self.optimizer.param_groups:
+                group["lr"] = group["initial_lr"] * f
+        return self.optimizer.param_groups[0]["lr"]
 
     # -- logging, checkpoints, evaluation ------------------------------------------------------
     def log_step(self, losses: dict, grad_norm, lr: float, step_s: float, data_s: float,
@@ -610,7 +680,7 @@ class Trainer:
                                 batch_in_epoch=batch_in_epoch, train_time_s=self.train_time,
                                 sampler={"seed": self.tcfg.seed, "epoch": epoch,
                                          "skip_batches": batch_in_epoch},
-                                config=self.cfg.to_dict(), rng=rngs)
+                                config=self.cfg.to_dict(), rng=rngs, ema=self.ema)
                 self.log.write(event="checkpoint", step=step, epoch=epoch,
                                path=self.ckpt_path.name)
             dist.barrier()
@@ -624,7 +694,8 @@ class Trainer:
             t0 = time.perf_counter()
             try:
                 with self.signals.immediate():
-                    metrics = self.evaluate_fn(self.model, self.cfg, self.tcfg.eval_max_frames)
+                    metrics = self.evaluate_fn(self.eval_model, self.cfg,
+                                               self.tcfg.eval_max_frames)
             except _StopNow:
                 metrics = None
             torch.set_rng_state(saved)
