@@ -19,7 +19,10 @@ referred object outside the model's range counts as missed, as in the official e
   taken *before* the score threshold, so every prompt has exactly one answer;
 * breakdowns (:mod:`t2s.eval.breakdown`) by required cue set and by class;
 * modality dropout: the same model evaluated with one sensor removed (``drop``), for each
-  single sensor of the model when asked (``drop_each``).
+  single sensor of the model when asked (``drop_each``);
+* the fusion's gates (``gates_by_cue``, for a fusion with modality weights such as SPMA):
+  the mean weight of each modality per required cue set, over the frames of that set, and
+  over every frame (``all``); None for fusions without weights.
 
 The report is written as ``report.json`` and ``report.md`` (atomically) in the output folder,
 with ``pred/`` (KITTI predictions of the full-sensor run) and ``pred_drop-<m>/`` beside them.
@@ -47,8 +50,8 @@ from .checkpoint import load_checkpoint, load_model_state
 from .device import to_device
 
 REPORT_KEYS = ("checkpoint", "step", "split", "frames", "sensors", "drop", "EAA", "DCA",
-               "grounding", "breakdown", "dropout", "dropout_by_sensor", "notes", "warnings",
-               "timing")
+               "grounding", "breakdown", "dropout", "dropout_by_sensor", "gates_by_cue", "notes",
+               "warnings", "timing")
 
 
 @torch.no_grad()
@@ -57,7 +60,8 @@ def predict(model, dataset, cfg: Config, drop=(), max_frames: int = 0, device="c
     """Run the model over the dataset's frames -> one record a frame::
 
         {"frame_id", "frame" (t2s.data.vod.Frame), "boxes" (K, 7) LiDAR, "scores" (K,),
-         "labels" (K,) class names, "top1_box" (7,), "top1_score", "top1_label"}
+         "labels" (K,) class names, "top1_box" (7,), "top1_score", "top1_label",
+         "gates" (M,) the fusion's modality weights over ``model.modalities`` or None}
     """
     model.eval()
     postprocessor = build_postprocessor(cfg)
@@ -74,13 +78,15 @@ def predict(model, dataset, cfg: Config, drop=(), max_frames: int = 0, device="c
         outputs = model(batch, drop=tuple(drop))
         kept = postprocessor(outputs, batch["prompts"])
         top1 = postprocessor.top1(outputs, batch["prompts"])
-        for frame, res, top in zip(frames, kept, top1):
+        gates = (outputs.get("extras") or {}).get("gates")
+        gates = [None] * len(frames) if gates is None else gates.detach().float().cpu().numpy()
+        for frame, res, top, g in zip(frames, kept, top1, gates):
             out.append({"frame_id": frame.frame_id, "frame": frame,
                         "boxes": res["boxes"].numpy().astype(np.float64).reshape(-1, 7),
                         "scores": res["scores"].numpy().astype(np.float64).reshape(-1),
                         "labels": np.asarray(res["labels"], dtype=str).reshape(-1),
                         "top1_box": top["box"], "top1_score": top["score"],
-                        "top1_label": top["label"]})
+                        "top1_label": top["label"], "gates": g})
     return out
 
 
@@ -135,6 +141,26 @@ def _scene_classes(frame):
     if frame.all_labels is not None:
         return list(frame.all_labels.name)
     return None
+
+
+def gates_by_cue(records, modalities) -> dict | None:
+    """``{cue set: {modality: mean gate}}`` of the records of :func:`predict` (cue sets as
+    :func:`t2s.eval.breakdown.cue_key` names them, ``none`` for a prompt needing no sensor,
+    and ``all`` over every frame; frames without cue metadata count in ``all`` only); None
+    when the model's fusion has no gates."""
+    rows = [(r["frame"], np.asarray(r["gates"], dtype=np.float64)) for r in records
+            if r.get("gates") is not None]
+    if not rows:
+        return None
+    groups: dict = {}
+    for frame, g in rows:
+        cues = getattr(frame, "cues", None)
+        if cues is not None:
+            groups.setdefault(Bd.cue_key(cues) or "none", []).append(g)
+        groups.setdefault("all", []).append(g)
+    order = [*Bd.CUE_SETS, "none", "all"]
+    return {key: {m: float(np.mean([g[j] for g in groups[key]])) for j, m in
+                  enumerate(modalities)} for key in sorted(groups, key=order.index)}
 
 
 def summary_metrics(scores: dict) -> dict:
@@ -212,7 +238,8 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
         "frames": len(recs), "sensors": cfg.model.sensors, "drop": list(drop),
         "EAA": main["EAA"], "DCA": main["DCA"], "grounding": main["grounding"],
         "breakdown": main["breakdown"], "dropout": dropout,
-        "dropout_by_sensor": dropout_by_sensor, "notes": notes,
+        "dropout_by_sensor": dropout_by_sensor,
+        "gates_by_cue": gates_by_cue(recs, model.modalities), "notes": notes,
         "warnings": capped_notes(main),
         "timing": {"seconds": round(seconds, 3),
                    "frames_per_s": round(len(recs) / max(seconds, 1e-9), 3)},
@@ -299,5 +326,17 @@ def report_markdown(r: dict) -> str:
             lines.append(f"| {k} | " + " | ".join(
                 f"{_f(v[g].get('EAA_mAP_3d_R11'))} / {_f(v[g].get('Acc@0.25'))}" if g in v else "-"
                 for g in groups) + " |")
+    lines += _gates_markdown(r.get("gates_by_cue"))
     lines += ["", f"Inference: {r['timing']['seconds']} s, {r['timing']['frames_per_s']} frames/s.", ""]
     return "\n".join(lines)
+
+
+def _gates_markdown(table) -> list:
+    if not table:
+        return []
+    mods = list(next(iter(table.values())))
+    lines = ["", "## Fusion gates by required cue set (mean weight per modality)", "",
+             "| cues | " + " | ".join(mods) + " |", "|---|" + "---|" * len(mods)]
+    for key, v in table.items():
+        lines.append(f"| {key} | " + " | ".join(f"{v[m]:.3f}" for m in mods) + " |")
+    return lines
