@@ -6,6 +6,12 @@ with :func:`t2s.geometry.count_points_in_boxes` on the referred boxes in the LiD
 radar points are first mapped radar -> camera -> LiDAR with the two calibs; every referred
 object of every labelled frame counts once (test frames without labels add nothing).
 ``PAPER_TABLE2`` holds the paper's numbers for comparisons (``format_table2(t, PAPER_TABLE2)``).
+
+``valid_boxes(root)`` is the split check: per split, the referred boxes that the VoD protocol
+scores (Car, Pedestrian, Cyclist after its 40 px height rule, in the root's own pixels, and
+for the DCA its corridor), counted by :func:`t2s.eval.vod_protocol.evaluate_vod` itself, and
+which (region, class) pairs hold fewer than 41 of them: there even a perfect detector's AP
+is capped below 100 (:func:`t2s.eval.vod_protocol.perfect_ap`).
 """
 from __future__ import annotations
 
@@ -17,6 +23,8 @@ import numpy as np
 from ..geometry import (count_points_in_boxes, points_in_boxes, radar_to_lidar_transform,
                         transform_points)
 from ..errors import DataError
+from ..eval.vod_protocol import CLASSES, MIN_HEIGHT, UNCAPPED_GT, evaluate_vod, perfect_ap
+from .kitti import Labels
 from .vod import RADAR_FOLDERS, VoDRoot
 
 SENSOR_COLUMNS = ("R1", "R3", "R5", "LiDAR")
@@ -159,6 +167,58 @@ def _read_meta(path) -> dict:
     return data if isinstance(data, dict) else {}
 
 
+def valid_boxes(root, limit=None, regions=("EAA", "DCA")) -> dict:
+    """The split check: ``{split: {"frames", "labelled", "EAA": {class: n}, "DCA": {...},
+    "capped": ["EAA Pedestrian", ...], "max_mAP_3d_R11": {region: cap}}}``.
+
+    ``n`` is the class's valid ground truth under the protocol's filters (the ``num_gt`` of
+    an evaluation of that split); ``capped`` names every (region, class) with fewer than 41,
+    where a perfect detector's 3D AP stays below 100.  A split without label files (a real
+    test split) has ``labelled`` 0 and nothing else.  ``limit``: as :func:`collect_stats`.
+    """
+    vr = _as_root(root)
+    min_height = MIN_HEIGHT * vr.pixel_scale
+    per_split: dict = {s: [] for s in vr.splits}
+    for fid, split in _frame_ids(vr, None, limit):
+        labels, has = vr.read_referred_labels(fid, split)
+        per_split[split].append(labels if has else None)
+    out = {}
+    for split, frames in per_split.items():
+        gt = [lab for lab in frames if lab is not None]
+        entry = {"frames": len(frames), "labelled": len(gt)}
+        if gt:
+            res = evaluate_vod(gt, [Labels()] * len(gt), regions=regions, min_height=min_height)
+            for reg in regions:
+                entry[reg] = {c: int(res[reg][c]["num_gt"]) for c in CLASSES}
+            entry["capped"] = [f"{reg} {c}" for reg in regions for c in CLASSES
+                               if entry[reg][c] < UNCAPPED_GT]
+            entry["max_mAP_3d_R11"] = {reg: sum(perfect_ap(entry[reg][c])[0] for c in CLASSES)
+                                       / len(CLASSES) for reg in regions}
+        out[split] = entry
+    return out
+
+
+def format_valid_boxes(check: dict, min_height: float | None = None) -> str:
+    """The lines ``t2s info`` prints for :func:`valid_boxes`."""
+    rule = f" ({min_height:g} px height rule)" if min_height is not None else ""
+    lines = [f"valid ground truth of the VoD protocol{rule}, EAA / DCA, per split "
+             f"(fewer than {UNCAPPED_GT} caps that class's AP below 100):"]
+    for split, e in check.items():
+        head = f"  {split:<6} {e['frames']} frames"
+        if not e["labelled"]:
+            lines.append(head + ": no label files")
+            continue
+        counts = ", ".join(f"{c} {e['EAA'][c]} / {e['DCA'][c]}" for c in CLASSES)
+        capped = {reg: [x.split(" ", 1)[1] for x in e["capped"] if x.startswith(reg + " ")]
+                  for reg in ("EAA", "DCA")}
+        verdict = (f"EAA capped: {', '.join(capped['EAA'])} (EAA mAP at most "
+                   f"{e['max_mAP_3d_R11']['EAA']:.1f} R11)" if capped["EAA"] else "EAA not capped")
+        if capped["DCA"]:
+            verdict += f"; DCA capped: {', '.join(capped['DCA'])}"
+        lines.append(f"{head}: {counts}; {verdict}")
+    return "\n".join(lines)
+
+
 def collect_stats(root, radars=None, limit=None) -> dict:
     """Everything ``t2s info`` prints, as a JSON-able dict."""
     vr = _as_root(root)
@@ -182,6 +242,8 @@ def collect_stats(root, radars=None, limit=None) -> dict:
         "referred_objects": int(sum(per_class.values())),
         "cues": cue_mix(vr, None, limit),
         "table2": table2(vr, counts=counts),
+        "min_height_px": MIN_HEIGHT * vr.pixel_scale,
+        "valid_boxes": valid_boxes(vr, limit),
     }
 
 
@@ -212,6 +274,8 @@ def format_stats(st: dict) -> str:
     for k, v in st["objects_per_class"].items():
         lines.append(f"  {k:<16} {v}")
     lines.append(format_table2(st["table2"], PAPER_TABLE2))
+    if st.get("valid_boxes"):
+        lines.append(format_valid_boxes(st["valid_boxes"], st.get("min_height_px")))
     return "\n".join(lines)
 
 
