@@ -9,6 +9,7 @@ base:
   synthetic_frames: 30
   max_steps: 8
   threads: 1
+  overrides: [model.query_init=heatmap]   # one query initialisation for every arm
 grid:
   sensors: [L, C+L+R5]
 runs:

@@ -11,8 +11,9 @@ base:
   max_steps: 0
   epochs: 80
   threads: 0
+  overrides: [model.query_init=learned]   # one query initialisation for every arm (C has no BEV map for heatmap queries)
 grid:
   sensors: [R5, L, L+R5, C+R5, C+L+R5]
 runs:
-  - {sensors: C, overrides: [model.query_init=learned]}   # camera only: no BEV map for heatmap queries
+  - {sensors: C}
   - {sensors: C+L+R5, text_encoder: none}   # the text-free row

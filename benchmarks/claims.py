@@ -1,0 +1,412 @@
+"""The paper's claims tested with seeds and 95 % intervals (issue 11): arms x seeds at one
+step budget on the synthetic benchmark, the paired differences by seed.
+
+Arms, each a string of config overrides on the preset (``ARMS``); every arm also gets the
+shared ones (``shared_overrides``): the step budget ``train.max_steps`` with no time budget,
+the cosine schedule that decays to that budget, the seed, and one query initialisation
+(``model.query_init``, ``--query-init``) for all of them:
+
+    tsformer   LRPS + SPMA on C+L+R5; the global text enters the initial queries (LRPS's)
+    mafs_sum   the FUTR3D-style baseline: MAFS + sum; the text reaches it through the
+               cross-attention on its FPN maps (model.text_fpn), not into the queries
+    lrps_sum   LRPS + sum
+    mafs_spma  MAFS + SPMA, text as for mafs_sum
+    text_free  tsformer with the text encoder ``none`` (the prompt cannot reach the model)
+    L, L+R5    tsformer on those sensors
+    C+L+R5     the sensor series' full set: the configuration of ``tsformer``, so its runs
+               are recorded under both names (``ALIASES``)
+
+Each (arm, seed) trains with ``python -m t2s train`` into ``OUT/<arm>/seed<S>`` and is
+evaluated on the val split (``python -m t2s evaluate``); its numbers are written into the
+results file at once (atomically), so a partial run is readable and a rerun skips every run
+already there.  A run folder that holds a checkpoint of the same run (``claims_run.json``)
+is resumed; one of another run is refused.  The results file holds::
+
+    {"protocol": {"steps": N, "seeds": [...], "val_frames": N, "preset", "root",
+                  "query_init", "shared": "overrides of every arm", "configs": {arm: "..."},
+                  "machine": {...}, "wall_s": training seconds of the runs so far,
+                  "num_gt": {"EAA": {"Car": n, "Pedestrian": n, "Cyclist": n}, "DCA": {...}},
+                  "capped": [...]},
+     "arms": {"tsformer": {"seeds": [...], "EAA_mAP": [one value per seed], "DCA_mAP": [...],
+                           "Acc@0.25": [...], "EAA_mAP_needs_R": [...], "Acc@0.25_needs_R": [...],
+                           "steps": N, "train_time_s": [...], "config": "..."}, ...},
+     "paired": {"tsformer - mafs_sum": {"mean": d, "ci95": [lo, hi], "sd", "n", "seeds",
+                                        "verdict"}, ...},                    (EAA mAP)
+     "paired_needs_radar": {...},            (the same pairs, EAA mAP on prompts needing radar)
+     "paired_metrics": {metric: {pair: {...}}},        (every metric above)
+     "goals": [{"goal": "...", "value": ..., "met": true | false | null}],
+     "runs": {"tsformer/seed0": {... one run ...}}}
+
+Pairs (``PAIRS``): ``tsformer - mafs_sum``, ``lrps_sum - mafs_sum``, ``mafs_spma - mafs_sum``,
+``L+R5 - L``, ``C+L+R5 - L+R5``; differences and intervals from t2s.eval.compare (paired by
+seed; a difference is *separated* only when its interval excludes 0).
+
+The real run (a later session; choose ``--steps`` where the learning curves flatten, at least
+3 seeds, on a root whose val split is not capped: ``python -m t2s info ROOT`` says so, see
+benchmarks/RESULTS.md "Split sizes"):
+
+    .venv/bin/python -m t2s synth data/claims_synth --frames 2000 --seed 0 --image-scale 0.25
+    .venv/bin/python benchmarks/claims.py --root data/claims_synth --steps 6000 --seeds 0 1 2 \\
+        --out runs/claims --jobs 1 --threads 2
+
+The check at a tiny size (the tiny preset, two seeds, a few steps, a small root):
+
+    .venv/bin/python -m t2s synth runs/data/claims-smoke --frames 40 --seed 0 --image-scale 0.1 \\
+        --frames-per-scene 2
+    .venv/bin/python benchmarks/claims.py --preset tiny --root runs/data/claims-smoke --steps 3 \\
+        --seeds 0 1 --out runs/claims-smoke --results runs/claims-smoke/claims.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from t2s.data.stats import valid_boxes  # noqa: E402
+from t2s.eval import compare  # noqa: E402
+from t2s.io import atomic_write_json  # noqa: E402
+
+# the baselines' text: through the cross-attention on their FPN maps, none into the queries
+BASELINE_TEXT = "model.text_queries=false model.text_fpn=cross_attention"
+ARMS = {
+    "tsformer": "model.sampler=lrps model.fusion=spma model.sensors=C+L+R5 "
+                "model.text_queries=true model.text_fpn=none",
+    "mafs_sum": f"model.sampler=mafs model.fusion=sum model.sensors=C+L+R5 {BASELINE_TEXT}",
+    "lrps_sum": "model.sampler=lrps model.fusion=sum model.sensors=C+L+R5 "
+                "model.text_queries=true model.text_fpn=none",
+    "mafs_spma": f"model.sampler=mafs model.fusion=spma model.sensors=C+L+R5 {BASELINE_TEXT}",
+    "text_free": "model.sampler=lrps model.fusion=spma model.sensors=C+L+R5 "
+                 "model.text_queries=true model.text_fpn=none model.text_encoder=none",
+    "L": "model.sampler=lrps model.fusion=spma model.sensors=L "
+         "model.text_queries=true model.text_fpn=none",
+    "L+R5": "model.sampler=lrps model.fusion=spma model.sensors=L+R5 "
+            "model.text_queries=true model.text_fpn=none",
+}
+ALIASES = {"C+L+R5": "tsformer"}
+ARM_NAMES = [*ARMS, *ALIASES]
+PAIRS = [("tsformer", "mafs_sum"), ("lrps_sum", "mafs_sum"), ("mafs_spma", "mafs_sum"),
+         ("L+R5", "L"), ("C+L+R5", "L+R5")]
+METRICS = ("EAA_mAP", "DCA_mAP", "Acc@0.25", "EAA_mAP_needs_R", "Acc@0.25_needs_R",
+           "EAA_mAP_no_R", "Acc@0.25_no_R")
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+_lock = threading.Lock()
+
+
+# -- one run ------------------------------------------------------------------------------------
+def shared_overrides(args) -> list[str]:
+    """What every arm shares and what its numbers depend on: the step budget and the
+    schedule that decays to it, the query initialisation, no evaluation while training
+    (the root and the seed come with each run)."""
+    return [f"train.max_steps={args.steps}", "train.time_budget_s=0", "train.scheduler=cosine",
+            f"train.warmup_steps={args.warmup_steps}", f"model.query_init={args.query_init}",
+            "train.eval_every=0", "train.eval_every_s=0", "train.eval_at_end=false",
+            *args.override]
+
+
+def run_overrides(arm: str, seed: int, args) -> list[str]:
+    """The train command's overrides of one run: the arm's, the shared ones, the root and the
+    seed, then how it runs (threads, device, checkpoints: these may change on a resume)."""
+    return [*shlex.split(ARMS[arm]), *shared_overrides(args), f"data.root={args.root}",
+            f"train.seed={seed}", f"train.num_threads={args.threads}",
+            f"train.device={args.device}", f"train.ckpt_every={args.ckpt_every}"]
+
+
+def run_spec(arm: str, seed: int, args) -> dict:
+    """What identifies a run (its folder is resumed only for the same spec)."""
+    return {"preset": args.preset, "arm": arm, "seed": seed, "root": _rel(args.root),
+            "overrides": [*shlex.split(ARMS[arm]), *shared_overrides(args)]}
+
+
+def _env(threads: int) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    return env
+
+
+def _log(path: Path) -> list:
+    if not path.exists():
+        return []
+    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+
+
+def train_and_evaluate(arm: str, seed: int, args) -> dict:
+    """Train (or resume) one run and evaluate it on the val split -> its record."""
+    run_dir = Path(args.out) / arm / f"seed{seed}"
+    spec = run_spec(arm, seed, args)
+    marker = run_dir / "claims_run.json"
+    resume = (run_dir / "checkpoint").exists()
+    if resume and (not marker.exists() or json.loads(marker.read_text()) != spec):
+        raise SystemExit(f"error: {run_dir}: holds a checkpoint of another run (no or a "
+                         f"different {marker.name}); delete the folder or pass another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(marker, spec)
+    env = _env(args.threads)
+    train_cmd = [sys.executable, "-m", "t2s", "train", "--config", args.preset, "--out",
+                 str(run_dir), "--no-progress", *(["--resume"] if resume else []),
+                 *run_overrides(arm, seed, args)]
+    t0 = time.time()
+    _call(train_cmd, env, run_dir / "train.out")
+    train_wall = time.time() - t0
+    device = "cuda" if args.device == "cuda" else "cpu"
+    eval_cmd = [sys.executable, "-m", "t2s", "evaluate", str(run_dir / "checkpoint"),
+                "--split", "val", "--out", str(run_dir / "eval_val"), "--device", device]
+    t1 = time.time()
+    _call(eval_cmd, env, run_dir / "evaluate.out")
+    return record(run_dir, {"train_process": round(train_wall, 1),
+                            "evaluate": round(time.time() - t1, 1)})
+
+
+def _call(cmd: list, env: dict, out_file: Path) -> None:
+    print("+", " ".join(shlex.quote(c) for c in cmd), flush=True)
+    with open(out_file, "w") as f:
+        proc = subprocess.run(cmd, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+    if proc.returncode:
+        tail = out_file.read_text().strip().splitlines()[-1:] or ["(no output)"]
+        raise RuntimeError(f"{cmd[3]} exited with {proc.returncode} ({out_file}): {tail[0]}")
+
+
+def record(run_dir: Path, walls: dict | None = None) -> dict:
+    """A run's entry: the val report's numbers, the steps and the training time."""
+    report = json.loads((run_dir / "eval_val" / "report.json").read_text())
+    log = _log(run_dir / "log.jsonl")
+    end = next((r for r in reversed(log) if r.get("event") == "end"), {})
+    sensor = (report.get("breakdown") or {}).get("sensor") or {}
+
+    def group(name, key):
+        v = (sensor.get(name) or {}).get(key)
+        return float(v) if v is not None else None
+    return {
+        "EAA_mAP": report["EAA"]["mAP_3d_R11"], "DCA_mAP": report["DCA"]["mAP_3d_R11"],
+        "Acc@0.25": report["grounding"]["Acc@0.25"],
+        "EAA_mAP_needs_R": group("needs R", "EAA_mAP_3d_R11"),
+        "Acc@0.25_needs_R": group("needs R", "Acc@0.25"),
+        "EAA_mAP_no_R": group("no R", "EAA_mAP_3d_R11"),
+        "Acc@0.25_no_R": group("no R", "Acc@0.25"),
+        "EAA_per_class": {c: report["EAA"][c]["3d_R11"] for c in CLASSES},
+        "gates_by_cue": report.get("gates_by_cue"),
+        "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
+        "val_frames": report["frames"], "wall_s": walls or {},
+        "run_dir": _rel(run_dir),
+    }
+
+
+def _rel(path) -> str:
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(path)
+
+
+# -- the results file ---------------------------------------------------------------------------
+def run_key(arm: str, seed: int) -> str:
+    return f"{arm}/seed{seed}"
+
+
+def load_results(path: Path, protocol: dict) -> dict:
+    """The results so far (a new file: nothing); one of another protocol is refused."""
+    if not path.exists():
+        return {"protocol": protocol, "arms": {}, "paired": {}, "runs": {}}
+    results = json.loads(path.read_text())
+    old = results.get("protocol", {})
+    for key in ("steps", "preset", "query_init", "shared", "root"):
+        if old.get(key) != protocol.get(key):
+            raise SystemExit(f"error: {path}: holds runs with {key} {old.get(key)!r}, not "
+                             f"{protocol.get(key)!r}; pass another --results")
+    results["protocol"] = {**old, **protocol, "seeds": sorted(set(old.get("seeds", []))
+                                                              | set(protocol["seeds"]))}
+    results.setdefault("runs", {})
+    return results
+
+
+def arms_table(results: dict, args=None) -> dict:
+    """``arms`` of the results file from its runs: per arm, one value per finished seed."""
+    arms = {}
+    for name in ARM_NAMES:
+        arm = ALIASES.get(name, name)
+        seeds = sorted(int(k.split("seed")[-1]) for k in results["runs"]
+                       if k.split("/")[0] == arm)
+        if not seeds:
+            continue
+        runs = [results["runs"][run_key(arm, s)] for s in seeds]
+        entry = {"seeds": seeds}
+        for m in METRICS:
+            entry[m] = [r.get(m) for r in runs]
+        entry["train_time_s"] = [r.get("train_time_s") for r in runs]
+        entry["steps"] = results["protocol"]["steps"]
+        entry["config"] = " ".join([results["protocol"].get("configs", {}).get(arm, ARMS[arm]),
+                                    results["protocol"].get("shared", "")]).strip()
+        if name in ALIASES:
+            entry["alias_of"] = arm
+        arms[name] = entry
+    return arms
+
+
+def paired(arms: dict, metric: str) -> dict:
+    """``{"A - B": {"mean", "ci95", "sd", "n", "seeds", "verdict", "note"}}`` of PAIRS."""
+    table = {a: {"seed": v["seeds"], metric: v[metric]} for a, v in arms.items()
+             if all(x is not None for x in v[metric])}
+    out = {}
+    for a, b in PAIRS:
+        if a not in table or b not in table:
+            continue
+        try:
+            d = compare.paired_difference(table, a, b, metric)
+        except ValueError as e:
+            out[f"{a} - {b}"] = {"mean": None, "ci95": None, "note": str(e)}
+            continue
+        out[d["pair"]] = {k: d[k] for k in ("mean", "ci95", "sd", "n", "seeds", "verdict",
+                                            "note")}
+    return out
+
+
+def goals(arms: dict, pairs_all: dict) -> list:
+    """The issue's goals, each with its value and whether it is met (None: not yet known)."""
+    def mean(arm, metric="EAA_mAP"):
+        v = arms.get(arm, {}).get(metric)
+        return sum(v) / len(v) if v and all(x is not None for x in v) else None
+
+    def ci_above_zero(pair):
+        ci = pairs_all["EAA_mAP"].get(pair, {}).get("ci95")
+        return None if ci is None else bool(ci[0] > 0)
+
+    series = [mean("L"), mean("L+R5"), mean("C+L+R5")]
+    gain = pairs_all.get("EAA_mAP_needs_R", {}).get("L+R5 - L", {}).get("mean")
+    gain_no = pairs_all.get("EAA_mAP_no_R", {}).get("L+R5 - L", {}).get("mean")
+    return [
+        {"goal": "tsformer - mafs_sum: 95 % interval above 0 (EAA mAP)",
+         "value": pairs_all["EAA_mAP"].get("tsformer - mafs_sum", {}).get("ci95"),
+         "met": ci_above_zero("tsformer - mafs_sum")},
+        {"goal": "text_free mean EAA mAP <= 2", "value": mean("text_free"),
+         "met": None if mean("text_free") is None else mean("text_free") <= 2},
+        {"goal": "means L <= L+R5 <= C+L+R5 (EAA mAP)", "value": series,
+         "met": None if None in series else series[0] <= series[1] <= series[2]},
+        {"goal": "radar's gain (L+R5 - L) larger on prompts that need radar than on the others",
+         "value": [gain, gain_no],
+         "met": None if gain is None or gain_no is None else gain > gain_no},
+    ]
+
+
+def summarise(results: dict) -> dict:
+    """Arms, paired differences and goals recomputed from the runs."""
+    arms = arms_table(results)
+    pairs_all = {m: paired(arms, m) for m in METRICS}
+    results["arms"] = arms
+    results["paired"] = pairs_all["EAA_mAP"]
+    results["paired_needs_radar"] = pairs_all["EAA_mAP_needs_R"]
+    results["paired_metrics"] = pairs_all
+    results["goals"] = goals(arms, pairs_all)
+    return results
+
+
+def save(path: Path, results: dict) -> None:
+    atomic_write_json(path, summarise(results))
+
+
+# -- the experiment -----------------------------------------------------------------------------
+def protocol_of(args) -> dict:
+    check = valid_boxes(args.root).get("val", {})
+    return {"steps": args.steps, "seeds": list(args.seeds), "preset": args.preset,
+            "root": _rel(args.root), "query_init": args.query_init,
+            "shared": " ".join(shared_overrides(args)), "configs": dict(ARMS),
+            "val_frames": check.get("frames"),
+            "num_gt": {reg: check.get(reg) for reg in ("EAA", "DCA")},
+            "capped": check.get("capped", []),
+            "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                        "cpus": os.cpu_count(), "device": args.device}}
+
+
+def todo(results: dict, arms, seeds) -> list:
+    """(arm, seed) pairs without numbers yet (aliases train nothing of their own)."""
+    real = []
+    for name in arms:
+        arm = ALIASES.get(name, name)
+        if arm not in real:
+            real.append(arm)
+    return [(a, s) for s in seeds for a in real if run_key(a, s) not in results["runs"]]
+
+
+def run_all(args, runner=train_and_evaluate) -> dict:
+    """Every missing (arm, seed) of ``args``; the results file is rewritten after each."""
+    path = Path(args.results)
+    results = load_results(path, protocol_of(args))
+    if results["protocol"]["capped"]:
+        print(f"warning: val split of {args.root} is capped: "
+              f"{', '.join(results['protocol']['capped'])} (fewer than 41 valid boxes)",
+              flush=True)
+    jobs = todo(results, args.arms, args.seeds)
+    print(f"{len(jobs)} runs to do, {len(results['runs'])} already in {path}", flush=True)
+    save(path, results)
+    t0 = time.time()
+
+    def one(arm, seed):
+        rec = runner(arm, seed, args)
+        with _lock:
+            results["runs"][run_key(arm, seed)] = rec
+            results["protocol"]["wall_s"] = round(results["protocol"].get("wall_s", 0.0)
+                                                  + (rec.get("wall_s") or {}).get(
+                                                      "train_process", 0.0), 1)
+            save(path, results)
+        print(f"done {run_key(arm, seed)}: EAA mAP {rec['EAA_mAP']:.2f} in "
+              f"{time.time() - t0:.0f} s", flush=True)
+
+    if args.jobs <= 1:
+        for arm, seed in jobs:
+            one(arm, seed)
+    else:
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            for fut in as_completed([pool.submit(one, a, s) for a, s in jobs]):
+                fut.result()
+    return summarise(results)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", required=True, help="synthetic root (python -m t2s synth)")
+    p.add_argument("--steps", type=int, required=True, help="the step budget of every run")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--arms", nargs="+", default=ARM_NAMES, choices=ARM_NAMES)
+    p.add_argument("--preset", default="lite", help="config preset (lite; tiny for checks)")
+    p.add_argument("--query-init", default="heatmap", choices=("heatmap", "learned"),
+                   help="model.query_init of every arm (default heatmap)")
+    p.add_argument("--warmup-steps", type=int, default=50)
+    p.add_argument("--ckpt-every", type=int, default=500,
+                   help="checkpoint every N steps (a killed run resumes from there)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads per run")
+    p.add_argument("--jobs", type=int, default=1, help="runs at once")
+    p.add_argument("--device", default="cpu", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--out", default="runs/claims", help="folder of the run folders")
+    p.add_argument("--results", default=str(REPO / "benchmarks" / "results" / "claims.json"))
+    p.add_argument("--override", action="append", default=[], metavar="key=value",
+                   help="one more override for every arm (repeatable)")
+    args = p.parse_args(argv)
+    if not (Path(args.root) / "lidar" / "ImageSets").is_dir():
+        p.error(f"--root {args.root}: not a VoD-layout root (no lidar/ImageSets); write one "
+                f"with python -m t2s synth")
+    if args.steps < 1:
+        p.error("--steps must be >= 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    results = run_all(args)
+    for pair, d in results["paired"].items():
+        ci = d.get("ci95")
+        print(f"{pair}: {d['mean']:+.2f} EAA mAP" if d.get("mean") is not None else pair,
+              f"[{ci[0]:+.2f}, {ci[1]:+.2f}] {d['verdict']}" if ci else "(no interval)")
+    print(f"wrote {args.results}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
