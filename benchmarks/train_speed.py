@@ -41,6 +41,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -124,6 +125,16 @@ def measure(tree: Path, config: str, root: Path, work: Path, tag: str, threads: 
             steps: int, jobs: int = 1, overrides=(), pin=None) -> list[dict]:
     """``jobs`` training runs of ``tree`` started together; one result dict per run."""
     procs = []
+    try:
+        return _measure(procs, tree, config, root, work, tag, threads, warmup, steps, jobs,
+                        overrides, pin)
+    finally:                                  # interrupted: no training process left behind
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+
+
+def _measure(procs, tree, config, root, work, tag, threads, warmup, steps, jobs, overrides, pin):
     for j in range(jobs):
         out = work / f"{tag}-{j}"
         shutil.rmtree(out, ignore_errors=True)
@@ -174,6 +185,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.add_argument("--keep", default=None, help="work folder to keep (default: a temp folder)")
     a = p.parse_args(argv)
+    # SIGTERM (a timeout) unwinds like Ctrl-C, so the worktree and the temp folder go away
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
 
     work = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="t2s-train-speed-"))
     work.mkdir(parents=True, exist_ok=True)
