@@ -224,7 +224,7 @@ def main(argv=None) -> int:
                    "num_threads": d["train"]["num_threads"]}
             print(f"[speed] both trees train the model of {a.config} as {rev} defines it, on "
                   f"its inputs ({', '.join(f'data.{k}={v}' for k, v in pin['data'].items())}, "
-                  f"batch {pin['batch_size']}, {pin['num_threads']} threads); data loading and "
+                  f"batch {pin['batch_size']}, {a.threads or pin['num_threads']} threads); data loading and "
                   f"engine options are each tree's own {a.config}")
         runs = {k: [] for k in trees}
         for r in range(a.rounds):
