@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from ..io import state_dict_mismatch
 from .efficientnet import build_efficientnet_lite0
-from .norm import batch_norm_eval, freeze_batch_norm
+from .norm import batch_norm_eval, freeze_batch_norm, init_conv_bn
 
 __all__ = ["BasicBlock", "Bottleneck", "ResNet", "FPN", "CameraEncoder",
            "build_camera_encoder", "RESNET_SPECS", "load_state_dict_file"]
@@ -179,12 +179,7 @@ class ResNet(nn.Module):
         self._freeze()
 
     def _init_weights(self) -> None:
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        init_conv_bn(self)
 
     def _frozen_modules(self) -> list[nn.Module]:
         mods: list[nn.Module] = []

@@ -50,7 +50,7 @@ import torch.nn.functional as F
 
 from ..errors import DataError
 from ..io import state_dict_mismatch
-from .norm import batch_norm_eval, freeze_batch_norm
+from .norm import batch_norm_eval, freeze_batch_norm, init_conv_bn
 
 __all__ = ["CameraWeightsError", "LITE0_STAGES", "WEIGHTS_PACKAGE", "WEIGHTS_FILE",
            "SameConv2d", "MBConvBlock", "EfficientNetLite0", "packaged_weights",
@@ -221,13 +221,9 @@ class EfficientNetLite0(nn.Module):
         return shapes
 
     def _init_weights(self) -> None:
+        init_conv_bn(self)
         for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-            elif isinstance(m, nn.Linear):
+            if isinstance(m, nn.Linear):
                 bound = 1 / math.sqrt(m.in_features)
                 nn.init.uniform_(m.weight, -bound, bound)
                 nn.init.zeros_(m.bias)

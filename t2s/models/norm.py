@@ -1,5 +1,6 @@
-"""Batch norm of pretrained backbones: frozen affine parameters and statistics kept in eval
-mode (the ResNets and EfficientNet-Lite share these two helpers)."""
+"""Batch norm of the camera CNNs: the initialisation of convolutions and batch norm, frozen
+affine parameters and statistics kept in eval mode (the ResNets and EfficientNet-Lite share
+these helpers)."""
 from __future__ import annotations
 
 from torch import nn
@@ -19,3 +20,13 @@ def batch_norm_eval(module: nn.Module) -> None:
     for m in module.modules():
         if isinstance(m, nn.BatchNorm2d):
             m.eval()
+
+
+def init_conv_bn(module: nn.Module) -> None:
+    """Kaiming-normal (fan out, ReLU) convolutions, batch norm at weight 1 and bias 0."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
