@@ -16,10 +16,12 @@ ImageNet weights), each the same model and the same forward pass up to float rou
 Each measurement runs in a fresh process: the model built from the preset, batches of the
 train split of a synthetic root (written once, 50 frames at image scale 0.25, unless
 ``--root``), ``--warmup`` steps, then ``--steps`` timed optimisation steps (forward, the
-criterion, backward, fused AdamW) with ``--threads`` threads; data loading is not timed (the
-batches are prepared before). Rounds alternate the order of the variants so that drifting
-load on a shared machine hits all alike; a variant's rate is the median of its rounds. The
-last line is ``frozen vs unfolded: N x``.
+criterion, backward, fused AdamW) with ``--threads`` threads and the allocator setting of
+``t2s train`` (``t2s.engine.train.keep_freed_memory``; without it every large activation is
+page-faulted afresh each step and the rate halves); data loading is not timed (the batches
+are prepared before). Rounds alternate the order of the variants so that drifting load on a
+shared machine hits all alike; a variant's rate is the median of its rounds. The last line is
+``frozen vs unfolded: N x``.
 """
 from __future__ import annotations
 
@@ -43,9 +45,10 @@ ONE = r"""
 import json, sys, time, torch
 from t2s.config import load_config
 from t2s.data.dataset import build_dataset, collate
-from t2s.engine.train import build_optimizer, set_train_mode
+from t2s.engine.train import build_optimizer, keep_freed_memory, set_train_mode
 from t2s.models import build
 root, threads, warmup, steps, fold = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] == "1"
+keep_freed_memory()           # as t2s train does
 torch.set_num_threads(threads)
 torch.manual_seed(0)
 cfg = load_config("lite", [f"data.root={root}", *sys.argv[6:]])
