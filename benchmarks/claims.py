@@ -288,6 +288,20 @@ def _call(cmd: list, env: dict, out_file: Path) -> None:
         raise RuntimeError(f"{cmd[3]} exited with {proc.returncode} ({out_file}): {tail[0]}")
 
 
+def cpu_name() -> str | None:
+    """The CPU model of this machine (Linux's /proc/cpuinfo; else what platform says, or None).
+
+    Kept in every run's record: runs of one experiment may come from different sessions on
+    different machines, and their step rates compare only within one CPU model."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
 def record(run_dir: Path, walls: dict | None = None) -> dict:
     """A run's entry: the val report's numbers, the steps and the training time."""
     report = json.loads((run_dir / "eval_val" / "report.json").read_text())
@@ -311,7 +325,7 @@ def record(run_dir: Path, walls: dict | None = None) -> dict:
         "EAA_per_class": {c: report["EAA"][c]["3d_R11"] for c in CLASSES},
         "gates_by_cue": report.get("gates_by_cue"),
         "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
-        "val_frames": report["frames"], "wall_s": walls or {},
+        "val_frames": report["frames"], "wall_s": walls or {}, "cpu": cpu_name(),
         "run_dir": _rel(run_dir),
     }
 
@@ -654,6 +668,18 @@ def main_table_markdown(table: dict) -> list[str]:
     return lines
 
 
+def rate_note(runs: dict) -> list:
+    """A line under the arms' table when the runs' step rates come from more than one CPU
+    model (or from runs that recorded none): which runs ran where."""
+    where = {}
+    for key, r in runs.items():
+        where.setdefault(r.get("cpu") or "CPU not recorded", []).append(key)
+    if len(where) < 2:
+        return []
+    return ["", "Step rates compare only within one machine; these runs ran on different ones: "
+            + "; ".join(f"{cpu}: {', '.join(sorted(keys))}" for cpu, keys in where.items()) + "."]
+
+
 def markdown(results: dict, camera: dict | None = None, main: dict | None = None) -> str:
     """The results file as the tables of benchmarks/RESULTS.md: per arm the mean ± sd and 95 %
     interval over seeds, the paired differences with their intervals and verdicts, the goals,
@@ -681,6 +707,7 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
                      f"{', '.join(map(str, a['seeds']))} | "
                      + " | ".join(_cell(a.get(m)) for m, _ in cols)
                      + (f" | {sum(rate) / len(rate):.2f} |" if rate else " | - |"))
+    lines += rate_note(results["runs"])
     lines += ["", "Paired differences (by seed; mean [95 % interval], n seeds):", "",
               "| pair | EAA mAP | EAA mAP, needs R | EAA mAP, no R | Acc@0.25 |", "|---|---|---|---|---|"]
     pm = results["paired_metrics"]

@@ -464,6 +464,11 @@ def test_claims_camera_arms_write_the_camera_comparison(root, tmp_path):
     assert "| C+L+R5 - L+R5 | +10.0 [+10.0, +10.0] n 3: separated (+) |" in table
     assert "| pretrained | 6.1 ± 1.1 [3.4, 8.8] | 31.0 ± 1.0 [28.5, 33.5] |" in table
     assert "| L+R5 - L | - |" in table                  # L never ran
+    assert "different ones" not in table                # the fake runs name no CPU
+    runs = {"a/seed0": {"cpu": "CPU X"}, "a/seed1": {"cpu": "CPU Y"}, "b/seed0": {}}
+    note = " ".join(claims.rate_note(runs))
+    assert "CPU X: a/seed0; CPU Y: a/seed1; CPU not recorded: b/seed0." in note
+    assert claims.rate_note({"a/seed0": {"cpu": "CPU X"}, "b/seed0": {"cpu": "CPU X"}}) == []
     # without a camera arm no camera file is written
     plain = claims.parse_args([a for a in argv if a != "--camera"][:-1] + [
         str(tmp_path / "none.json")] + ["--results", str(tmp_path / "plain.json")])
