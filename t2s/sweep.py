@@ -139,6 +139,10 @@ class _Interrupts:
             raise SweepInterrupted(signum)
 
 
+#: seconds a terminated worker has to stop its run (kernel included) before it is killed
+STOP_GRACE_S = 60
+
+
 def _ignore_sigint() -> None:
     """Pool workers leave Ctrl-C to the sweep process, which stops them with SIGTERM."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -619,7 +623,7 @@ def _run_parallel(notebook, out: Path, todo: list, jobs: int, kernel_name, timeo
         for w in workers:
             if w.is_alive():
                 w.terminate()
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + STOP_GRACE_S
         for w in workers:
             w.join(max(0.1, deadline - time.monotonic()))
             if w.is_alive():

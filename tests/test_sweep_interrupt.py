@@ -101,7 +101,9 @@ def test_parallel_sweep_sigterm_stops_every_worker(tmp_path):
             for pid in workers:
                 os.kill(pid, signal.SIGKILL)
     assert proc.returncode == 143, stdout + err
-    assert time.time() - t0 < 45  # not a pool's shutdown timeout
+    # within the workers' grace period (on a loaded machine a kernel can take most of it to
+    # stop), not a pool's shutdown waiting for the gated runs, which would never end
+    assert time.time() - t0 < sweep.STOP_GRACE_S + 30
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert err.startswith("interrupted by SIGTERM: run(s) x=1, x=2 marked interrupted; "
                           "resume with: python -m t2s sweep"), err
