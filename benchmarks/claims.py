@@ -700,13 +700,17 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
     for name, a in arms.items():
         if name in MAIN_ALIASES:          # the main table's names of these runs: its own table
             continue
-        rate = [r["steps"] / r["train_time_s"] for k, r in results["runs"].items()
-                if k.split("/")[0] == ALIASES.get(name, name) and r.get("steps")
-                and r.get("train_time_s")]
+        rate = {}                         # CPU model -> the arm's runs' steps per second
+        for k, r in results["runs"].items():
+            if k.split("/")[0] == ALIASES.get(name, name) and r.get("steps") \
+                    and r.get("train_time_s"):
+                rate.setdefault(r.get("cpu") or "CPU not recorded", []).append(
+                    r["steps"] / r["train_time_s"])
+        cell = " / ".join(f"{sum(v) / len(v):.2f}" + (f" ({cpu})" if len(rate) > 1 else "")
+                          for cpu, v in rate.items())
         lines.append(f"| {name}{' (= ' + a['alias_of'] + ')' if a.get('alias_of') else ''} | "
                      f"{', '.join(map(str, a['seeds']))} | "
-                     + " | ".join(_cell(a.get(m)) for m, _ in cols)
-                     + (f" | {sum(rate) / len(rate):.2f} |" if rate else " | - |"))
+                     + " | ".join(_cell(a.get(m)) for m, _ in cols) + f" | {cell or '-'} |")
     lines += rate_note(results["runs"])
     lines += ["", "Paired differences (by seed; mean [95 % interval], n seeds):", "",
               "| pair | EAA mAP | EAA mAP, needs R | EAA mAP, no R | Acc@0.25 |", "|---|---|---|---|---|"]

@@ -469,6 +469,10 @@ def test_claims_camera_arms_write_the_camera_comparison(root, tmp_path):
     note = " ".join(claims.rate_note(runs))
     assert "CPU X: a/seed0; CPU Y: a/seed1; CPU not recorded: b/seed0." in note
     assert claims.rate_note({"a/seed0": {"cpu": "CPU X"}, "b/seed0": {"cpu": "CPU X"}}) == []
+    mixed = json.loads((tmp_path / "claims.json").read_text())
+    mixed["runs"]["tsformer/seed0"]["train_time_s"] = 1.0
+    mixed["runs"]["tsformer/seed0"]["cpu"] = "CPU X"
+    assert "| 2.00 (CPU X) / 0.50 (CPU not recorded) |" in claims.markdown(mixed)  # rate per CPU
     # without a camera arm no camera file is written
     plain = claims.parse_args([a for a in argv if a != "--camera"][:-1] + [
         str(tmp_path / "none.json")] + ["--results", str(tmp_path / "plain.json")])
