@@ -339,7 +339,10 @@ def test_lidar_and_radar_encoders_equal_old_code():
         g_ref = torch.autograd.grad(sum((x * p).sum() for x, p in zip(ref, probes)),
                                     list(twin.parameters()))
         for x, y in zip(g_new, g_ref):
-            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+            # float32 sums over hundreds of points in another order: the rounding scales with
+            # the gradient's size (up to about 150 here; measured 1e-6 of it on two CPU models,
+            # where a fixed atol of 1e-4 failed on one of them)
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5 * float(y.abs().max()))
 
 
 # -- heatmap query init: resize, then the 1x1 projection ---------------------------------------
