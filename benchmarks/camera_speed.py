@@ -17,9 +17,8 @@ Each measurement runs in a fresh process: the model built from the preset, batch
 train split of a synthetic root (written once, 50 frames at image scale 0.25, unless
 ``--root``), ``--warmup`` steps, then ``--steps`` timed optimisation steps (forward, the
 criterion, backward, fused AdamW) with ``--threads`` threads and the allocator setting of
-``t2s train`` (``t2s.engine.train.keep_freed_memory``; without it every large activation is
-page-faulted afresh each step and the rate halves); data loading is not timed (the batches
-are prepared before). Rounds alternate the order of the variants so that drifting load on a
+``t2s train`` (``t2s.engine.train.keep_freed_memory``); data loading is not timed (the
+batches are prepared before). Rounds alternate the order of the variants so that drifting load on a
 shared machine hits all alike; a variant's rate is the median of its rounds. The last line is
 ``frozen vs unfolded: N x``.
 """
