@@ -437,6 +437,22 @@ def summarise(results: dict) -> dict:
     return results
 
 
+def _rates(runs: dict, arm: str) -> dict:
+    """{CPU model: [steps per second of each of ``arm``'s runs on it]}."""
+    out = {}
+    for k, r in runs.items():
+        if k.split("/")[0] == ALIASES.get(arm, arm) and r.get("steps") and r.get("train_time_s"):
+            out.setdefault(r.get("cpu") or "CPU not recorded", []).append(
+                r["steps"] / r["train_time_s"])
+    return out
+
+
+def _rate_cell(by_cpu: dict) -> str:
+    """Mean steps/s, per CPU model where the runs ran on more than one."""
+    return " / ".join(f"{sum(v) / len(v):.2f}" + (f" ({cpu})" if len(by_cpu) > 1 else "")
+                      for cpu, v in by_cpu.items()) or "-"
+
+
 def camera_summary(results: dict) -> dict | None:
     """issue 17's ``camera.json`` from the runs (None without a camera arm): per camera,
     ``C`` and ``C+L+R5`` EAA mAP per seed and ``colour_Acc@0.25`` (C+L+R5's Acc@0.25 on the
@@ -447,17 +463,19 @@ def camera_summary(results: dict) -> dict | None:
         return None
 
     def rate(arm):
-        runs = [r for k, r in results["runs"].items() if k.split("/")[0] == ALIASES.get(arm, arm)]
-        rates = [r["steps"] / r["train_time_s"] for r in runs
-                 if r.get("steps") and r.get("train_time_s")]
+        rates = [v for vs in _rates(results["runs"], arm).values() for v in vs]
         return round(sum(rates) / len(rates), 3) if rates else None
+
+    def by_cpu(arm):
+        return {cpu: round(sum(v) / len(v), 3) for cpu, v in _rates(results["runs"], arm).items()}
 
     def side(c, cl):
         a, b = arms.get(c, {}), arms.get(cl, {})
         return {"C": a.get("EAA_mAP"), "C_seeds": a.get("seeds"), "C+L+R5": b.get("EAA_mAP"),
                 "C+L+R5_seeds": b.get("seeds"), "colour_Acc@0.25": b.get("Acc@0.25_needs_C"),
                 "colour_EAA_mAP": b.get("EAA_mAP_needs_C"),
-                "steps_per_s": {"C": rate(c), "C+L+R5": rate(cl)}}
+                "steps_per_s": {"C": rate(c), "C+L+R5": rate(cl)},
+                "steps_per_s_by_cpu": {"C": by_cpu(c), "C+L+R5": by_cpu(cl)}}
     out = {"protocol": {k: results["protocol"].get(k) for k in
                         ("steps", "seeds", "preset", "root", "val_frames", "num_gt", "machine")},
            "pretrained": side("C", "C+L+R5"), "scratch": side("C_scratch", "C+L+R5_scratch"),
@@ -700,17 +718,10 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
     for name, a in arms.items():
         if name in MAIN_ALIASES:          # the main table's names of these runs: its own table
             continue
-        rate = {}                         # CPU model -> the arm's runs' steps per second
-        for k, r in results["runs"].items():
-            if k.split("/")[0] == ALIASES.get(name, name) and r.get("steps") \
-                    and r.get("train_time_s"):
-                rate.setdefault(r.get("cpu") or "CPU not recorded", []).append(
-                    r["steps"] / r["train_time_s"])
-        cell = " / ".join(f"{sum(v) / len(v):.2f}" + (f" ({cpu})" if len(rate) > 1 else "")
-                          for cpu, v in rate.items())
         lines.append(f"| {name}{' (= ' + a['alias_of'] + ')' if a.get('alias_of') else ''} | "
                      f"{', '.join(map(str, a['seeds']))} | "
-                     + " | ".join(_cell(a.get(m)) for m, _ in cols) + f" | {cell or '-'} |")
+                     + " | ".join(_cell(a.get(m)) for m, _ in cols)
+                     + f" | {_rate_cell(_rates(results['runs'], name))} |")
     lines += rate_note(results["runs"])
     lines += ["", "Paired differences (by seed; mean [95 % interval], n seeds):", "",
               "| pair | EAA mAP | EAA mAP, needs R | EAA mAP, no R | Acc@0.25 |", "|---|---|---|---|---|"]
@@ -729,9 +740,11 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
                   "|---|---|---|---|---|"]
         for side in ("pretrained", "scratch"):
             c = camera[side]
-            r = c["steps_per_s"]
+            cam_arms = ("C", "C+L+R5") if side == "pretrained" else ("C_scratch",
+                                                                      "C+L+R5_scratch")
+            r = [_rate_cell(_rates(results["runs"], arm)) for arm in cam_arms]
             lines.append(f"| {side} | {_cell(c['C'])} | {_cell(c['C+L+R5'])} | "
-                         f"{_cell(c['colour_Acc@0.25'])} | {r['C'] or '-'} / {r['C+L+R5'] or '-'} |")
+                         f"{_cell(c['colour_Acc@0.25'])} | {r[0]} / {r[1]} |")
         lines += ["", "| pair | EAA mAP | Acc@0.25, needs C |", "|---|---|---|"]
         for a, b in CAMERA_PAIRS:
             key = f"{a} - {b}"

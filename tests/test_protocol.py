@@ -453,6 +453,7 @@ def test_claims_camera_arms_write_the_camera_comparison(root, tmp_path):
     assert cam["pretrained"]["C+L+R5"] == [30, 31, 32]
     assert cam["pretrained"]["colour_Acc@0.25"] == [30, 31, 32]
     assert cam["pretrained"]["steps_per_s"] == {"C": 0.5, "C+L+R5": 0.5}
+    assert cam["scratch"]["steps_per_s_by_cpu"]["C"] == {"CPU not recorded": 0.5}
     d = cam["paired"]["EAA_mAP"]["C - C_scratch"]
     assert d["mean"] == pytest.approx(4.1) and d["ci95"][0] > 0
     assert cam["paired"]["Acc@0.25_needs_C"]["C+L+R5 - L+R5"]["mean"] == pytest.approx(10)
@@ -472,7 +473,9 @@ def test_claims_camera_arms_write_the_camera_comparison(root, tmp_path):
     mixed = json.loads((tmp_path / "claims.json").read_text())
     mixed["runs"]["tsformer/seed0"]["train_time_s"] = 1.0
     mixed["runs"]["tsformer/seed0"]["cpu"] = "CPU X"
-    assert "| 2.00 (CPU X) / 0.50 (CPU not recorded) |" in claims.markdown(mixed)  # rate per CPU
+    table = claims.markdown(mixed, claims.camera_summary(mixed))
+    assert "| 2.00 (CPU X) / 0.50 (CPU not recorded) |" in table        # rate per CPU
+    assert "| 0.50 / 2.00 (CPU X) / 0.50 (CPU not recorded) |" in table  # C / C+L+R5 (= tsformer)
     # without a camera arm no camera file is written
     plain = claims.parse_args([a for a in argv if a != "--camera"][:-1] + [
         str(tmp_path / "none.json")] + ["--results", str(tmp_path / "plain.json")])
