@@ -437,19 +437,28 @@ def summarise(results: dict) -> dict:
     return results
 
 
-def _rates(runs: dict, arm: str) -> dict:
-    """{CPU model: [steps per second of each of ``arm``'s runs on it]}."""
-    out = {}
-    for k, r in runs.items():
-        if k.split("/")[0] == ALIASES.get(arm, arm) and r.get("steps") and r.get("train_time_s"):
-            out.setdefault(r.get("cpu") or "CPU not recorded", []).append(
-                r["steps"] / r["train_time_s"])
-    return out
+def _cpu(run: dict) -> str:
+    return run.get("cpu") or "CPU not recorded"
+
+
+def _rates(runs: dict, arm: str) -> list:
+    """(CPU model, steps per second) of each of ``arm``'s runs."""
+    return [(_cpu(r), r["steps"] / r["train_time_s"]) for k, r in runs.items()
+            if k.split("/")[0] == ALIASES.get(arm, arm) and r.get("steps")
+            and r.get("train_time_s")]
+
+
+def _mean_by_cpu(rates: list) -> dict:
+    """{CPU model: mean steps per second of the runs on it} from :func:`_rates`."""
+    groups = {}
+    for cpu, v in rates:
+        groups.setdefault(cpu, []).append(v)
+    return {cpu: round(sum(v) / len(v), 3) for cpu, v in groups.items()}
 
 
 def _rate_cell(by_cpu: dict) -> str:
     """Mean steps/s, per CPU model where the runs ran on more than one."""
-    return " / ".join(f"{sum(v) / len(v):.2f}" + (f" ({cpu})" if len(by_cpu) > 1 else "")
+    return " / ".join(f"{v:.2f}" + (f" ({cpu})" if len(by_cpu) > 1 else "")
                       for cpu, v in by_cpu.items()) or "-"
 
 
@@ -462,20 +471,15 @@ def camera_summary(results: dict) -> dict | None:
     if not any(a in arms for a in CAMERA_ARMS):
         return None
 
-    def rate(arm):
-        rates = [v for vs in _rates(results["runs"], arm).values() for v in vs]
-        return round(sum(rates) / len(rates), 3) if rates else None
-
-    def by_cpu(arm):
-        return {cpu: round(sum(v) / len(v), 3) for cpu, v in _rates(results["runs"], arm).items()}
-
     def side(c, cl):
         a, b = arms.get(c, {}), arms.get(cl, {})
+        rates = {"C": _rates(results["runs"], c), "C+L+R5": _rates(results["runs"], cl)}
         return {"C": a.get("EAA_mAP"), "C_seeds": a.get("seeds"), "C+L+R5": b.get("EAA_mAP"),
                 "C+L+R5_seeds": b.get("seeds"), "colour_Acc@0.25": b.get("Acc@0.25_needs_C"),
                 "colour_EAA_mAP": b.get("EAA_mAP_needs_C"),
-                "steps_per_s": {"C": rate(c), "C+L+R5": rate(cl)},
-                "steps_per_s_by_cpu": {"C": by_cpu(c), "C+L+R5": by_cpu(cl)}}
+                "steps_per_s": {k: round(sum(v for _, v in r) / len(r), 3) if r else None
+                                for k, r in rates.items()},
+                "steps_per_s_by_cpu": {k: _mean_by_cpu(r) for k, r in rates.items()}}
     out = {"protocol": {k: results["protocol"].get(k) for k in
                         ("steps", "seeds", "preset", "root", "val_frames", "num_gt", "machine")},
            "pretrained": side("C", "C+L+R5"), "scratch": side("C_scratch", "C+L+R5_scratch"),
@@ -691,7 +695,7 @@ def rate_note(runs: dict) -> list:
     model (or from runs that recorded none): which runs ran where."""
     where = {}
     for key, r in runs.items():
-        where.setdefault(r.get("cpu") or "CPU not recorded", []).append(key)
+        where.setdefault(_cpu(r), []).append(key)
     if len(where) < 2:
         return []
     return ["", "Step rates compare only within one machine; these runs ran on different ones: "
@@ -721,7 +725,7 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
         lines.append(f"| {name}{' (= ' + a['alias_of'] + ')' if a.get('alias_of') else ''} | "
                      f"{', '.join(map(str, a['seeds']))} | "
                      + " | ".join(_cell(a.get(m)) for m, _ in cols)
-                     + f" | {_rate_cell(_rates(results['runs'], name))} |")
+                     + f" | {_rate_cell(_mean_by_cpu(_rates(results['runs'], name)))} |")
     lines += rate_note(results["runs"])
     lines += ["", "Paired differences (by seed; mean [95 % interval], n seeds):", "",
               "| pair | EAA mAP | EAA mAP, needs R | EAA mAP, no R | Acc@0.25 |", "|---|---|---|---|---|"]
@@ -740,11 +744,10 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
                   "|---|---|---|---|---|"]
         for side in ("pretrained", "scratch"):
             c = camera[side]
-            cam_arms = ("C", "C+L+R5") if side == "pretrained" else ("C_scratch",
-                                                                      "C+L+R5_scratch")
-            r = [_rate_cell(_rates(results["runs"], arm)) for arm in cam_arms]
+            r = c.get("steps_per_s_by_cpu") or {}
             lines.append(f"| {side} | {_cell(c['C'])} | {_cell(c['C+L+R5'])} | "
-                         f"{_cell(c['colour_Acc@0.25'])} | {r[0]} / {r[1]} |")
+                         f"{_cell(c['colour_Acc@0.25'])} | {_rate_cell(r.get('C') or {})} / "
+                         f"{_rate_cell(r.get('C+L+R5') or {})} |")
         lines += ["", "| pair | EAA mAP | Acc@0.25, needs C |", "|---|---|---|"]
         for a, b in CAMERA_PAIRS:
             key = f"{a} - {b}"
