@@ -68,30 +68,6 @@ def write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def make_batch(b, hw, n_lidar, n_radar, seed=0):
-    """Random frames in the model's point range, a pinhole looking along LiDAR +x, two targets
-    per frame (a car and a pedestrian)."""
-    import torch
-    g = torch.Generator().manual_seed(seed)
-    h, w = hw
-    lo, span = torch.tensor([0.0, -25.6, -3.0]), torch.tensor([51.2, 51.2, 5.0])
-    p = torch.tensor([[w / 2, -w / 2, 0, 0], [h / 2, 0, -h / 2, 0], [1.0, 0, 0, 0], [0, 0, 0, 1]])
-    lidar = [torch.cat([torch.rand(n_lidar, 3, generator=g) * span + lo,
-                        torch.rand(n_lidar, 1, generator=g) * 255], 1) for _ in range(b)]
-    radar = [torch.cat([torch.rand(n_radar, 3, generator=g) * span + lo,
-                        torch.randn(n_radar, 3, generator=g),
-                        -torch.randint(0, 5, (n_radar, 1), generator=g).float()], 1)
-             for _ in range(b)]
-    boxes = torch.tensor([[12.0, 3.0, -1.0, 4.0, 1.8, 1.5, 0.3],
-                          [25.0, -6.0, -0.8, 0.7, 0.6, 1.7, -1.2]])
-    prompts = ["the red car on the left", "a moving cyclist about 20 m ahead"] * b
-    return {"images": torch.randn(b, 3, h, w, generator=g), "lidar2img": p[None].repeat(b, 1, 1),
-            "image_hw": (h, w), "lidar": lidar, "radar": radar, "prompts": prompts[:b],
-            "targets": [{"boxes": boxes.clone(), "labels": torch.tensor([0, 1])}
-                        for _ in range(b)],
-            "frame_ids": [f"{i:05d}" for i in range(b)]}
-
-
 def configs(quick: bool) -> list:
     """``(name, Config, batch kwargs)`` of every configuration part 1 compares."""
     import yaml
@@ -142,9 +118,10 @@ def compare_one(name, cfg, batch_kw, device, rtol, grad_rtol) -> dict:
 
     from t2s.engine.device import to_device
     from t2s.models import build
+    from t2s.models.random_batch import random_batch
     torch.manual_seed(0)
     model, criterion, _ = build(cfg)
-    batch = make_batch(**batch_kw)
+    batch = random_batch(**batch_kw)
     dbatch = to_device(batch, device)
     res = {"config": name}
     # eval, no gradients
@@ -215,6 +192,7 @@ def part_fps(args, device) -> dict:
     from t2s.config import load_config, update_config
     from t2s.engine.device import to_device
     from t2s.models import build
+    from t2s.models.random_batch import random_batch
     cfg = load_config("paper")
     text = ({"text_encoder": "clip", "text_options": {"clip_checkpoint": args.clip}}
             if args.clip else {"text_encoder": "small"})
@@ -223,7 +201,7 @@ def part_fps(args, device) -> dict:
     model = build(cfg.validate())[0].to(device).eval()
     hw = (128, 192) if args.quick else (1216, 1936)
     n_lidar, n_radar = (2000, 100) if args.quick else (30000, 1500)
-    batch = to_device(make_batch(1, hw, n_lidar, n_radar), device)
+    batch = to_device(random_batch(hw, n_lidar, n_radar), device)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     times = []
     with torch.no_grad():

@@ -46,22 +46,6 @@ def rss_mib() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 
 
-def make_batch(hw, n_lidar, n_radar, seed=0):
-    import torch
-    g = torch.Generator().manual_seed(seed)
-    h, w = hw
-    lo, span = torch.tensor([0.0, -25.6, -3.0]), torch.tensor([51.2, 51.2, 5.0])
-    # a pinhole looking along LiDAR +x with a 90 degree field of view
-    p = torch.tensor([[w / 2, -w / 2, 0, 0], [h / 2, 0, -w / 2, 0], [1.0, 0, 0, 0], [0, 0, 0, 1]])
-    lidar = torch.cat([torch.rand(n_lidar, 3, generator=g) * span + lo,
-                       torch.rand(n_lidar, 1, generator=g) * 255], 1)
-    radar = torch.cat([torch.rand(n_radar, 3, generator=g) * span + lo,
-                       torch.randn(n_radar, 4, generator=g)], 1)
-    return {"images": torch.randn(1, 3, h, w, generator=g), "lidar2img": p[None],
-            "image_hw": (h, w), "lidar": [lidar], "radar": [radar],
-            "prompts": ["the moving cyclist about twenty metres ahead on the right"]}
-
-
 def build(preset: str, sensors: str, model_kind: str):
     import torch
     from t2s.models.config import model_preset
@@ -80,9 +64,11 @@ def build(preset: str, sensors: str, model_kind: str):
 def memory(preset: str, sensors: str, model_kind: str, threads: int) -> dict:
     """Parameters and peak memory of one configuration (run in a fresh process)."""
     import torch
+
+    from t2s.models.random_batch import random_batch
     torch.set_num_threads(threads)
     model = build(preset, sensors, model_kind)
-    batch = make_batch(*INPUTS[preset])
+    batch = random_batch(*INPUTS[preset])
     base = rss_mib()
     with torch.no_grad():
         model(batch)
@@ -96,9 +82,11 @@ def latency(preset: str, sensors: str, repeats: int, warmup: int, threads: int) 
     """Both models in one process, runs interleaved (A B A B ...) so that drifting load on a
     shared machine hits both alike; wall-clock and process-CPU medians."""
     import torch
+
+    from t2s.models.random_batch import random_batch
     torch.set_num_threads(threads)
     models = {k: build(preset, sensors, k) for k in ("tsformer", "mafs+sum")}
-    batch = make_batch(*INPUTS[preset])
+    batch = random_batch(*INPUTS[preset])
     wall = {k: [] for k in models}
     cpu = {k: [] for k in models}
     with torch.no_grad():

@@ -3,22 +3,17 @@
 CUDA where there is none is a clear error rather than a silent CPU run."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
+from benchmark_script import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def cc():
-    spec = importlib.util.spec_from_file_location("cuda_check", REPO / "benchmarks" / "cuda_check.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("cuda_check")
 
 
 def test_equality_part_on_the_cpu_writes_every_config(cc, tmp_path):

@@ -2,7 +2,6 @@
 modality dropout, SPMA's Top-K warm-up, gates by cue set, the split check, claims.py."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmark_script import load_benchmark
 from engine_root import make_tiny_root
 from t2s.config import ConfigError, load_config
 from t2s.data.dataset import GroundingDataset, collate, droppable_modalities
@@ -359,10 +359,7 @@ def test_split_check_counts_the_valid_boxes_and_names_the_capped(tmp_path, capsy
 
 # -- claims.py ------------------------------------------------------------------------------------
 def _claims():
-    spec = importlib.util.spec_from_file_location("claims", REPO / "benchmarks" / "claims.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("claims")
 
 
 def test_claims_writes_each_run_at_once_and_a_rerun_skips_the_finished(root, tmp_path):

@@ -3,7 +3,6 @@ tags that mean what they say, radar that reads like View-of-Delft's, neutral fil
 shortcut probe (benchmarks/shortcuts.py) and the refusal of roots of another version."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 from collections import Counter
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmark_script import load_benchmark
 from t2s.cli import main as cli_main
 from t2s.data.calib import format_calib
 from t2s.data.kitti import Labels, format_labels
@@ -25,14 +25,9 @@ from t2s.data.vod import VoDRoot
 from t2s.errors import DataError
 from t2s.geometry import alpha_from_rot, boxes_to_2d, lidar_boxes_to_camera_labels
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def _load_probe():
-    spec = importlib.util.spec_from_file_location("shortcuts", REPO / "benchmarks" / "shortcuts.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("shortcuts")
 
 
 @pytest.fixture(scope="module")
