@@ -5,8 +5,9 @@ cut short keeps what it measured):
 
 1. **Models on the GPU equal the CPU.**  The configurations the model tests build (the tiny
    sizes of tests/: every sampler x fusion on C+L+R5, every sensor subset, each baseline of
-   configs/baselines/, and the ``lite`` and ``paper`` presets on reduced input) are built once
-   on the CPU with seed 0, copied to the device, and compared:
+   configs/baselines/, and the ``lite`` and ``paper`` presets on reduced input, with their
+   dropout set to 0 as tiny's so that train mode runs the same network on both devices) are
+   built once on the CPU with seed 0, copied to the device, and compared:
 
    * eval mode, no gradients: every output tensor (``logits``, ``boxes``, ``class_logits``,
      ``ref_points``) within ``--rtol`` of the CPU's, as max|gpu - cpu| / max|cpu|;
@@ -36,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import statistics
 import subprocess
@@ -47,6 +47,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from t2s.io import atomic_write_json  # noqa: E402
 
 SAMPLERS = ("lrps", "mafs", "detr3d")
 FUSIONS = ("spma", "sum", "concat_mlp", "cross_attention", "gmu", "se")
@@ -59,13 +61,6 @@ TINY = dict(dim=32, num_heads=4, num_layers=2, num_queries=10, ffn_dim=64, dropo
             camera_depth=18, camera_base_channels=8, camera_levels=2, lidar_pillar=(1.6, 1.6),
             lidar_bev_channels=(16, 32), lidar_bev_blocks=(1, 1), lidar_levels=2,
             radar_pillar=(1.6, 1.6), radar_levels=1, heatmap_size=(8, 8))
-
-
-def write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 def configs(quick: bool) -> list:
@@ -100,7 +95,10 @@ def configs(quick: bool) -> list:
     if not quick:
         for preset, hw in (("lite", (304, 484)), ("paper", (128, 192))):
             cfg = load_config(preset)
-            update_config(cfg, {"model": {"text_encoder": "small"}}, source=preset)
+            # no dropout (as tiny): the two devices must run the same network in train mode
+            update_config(cfg, {"model": {"text_encoder": "small", "dropout": 0.0,
+                                          "text_options": {"small": {"dropout": 0.0}}}},
+                          source=preset)
             out.append((f"{preset} preset C+L+R5", cfg.validate(),
                         dict(b=2, hw=hw, n_lidar=8000, n_radar=400)))
     return out
@@ -131,11 +129,8 @@ def compare_one(name, cfg, batch_kw, device, rtol, grad_rtol) -> dict:
         model.to(device)
         got = model(dbatch)
     res["output_rel"] = {k: rel(got[k], ref[k]) for k in OUTPUTS if k in ref}
-    # train mode: the head's criterion, backward (dropout is 0 in every compared config but
-    # the presets, whose dropout is switched off here so both devices draw the same network)
-    for m in model.modules():
-        if isinstance(m, torch.nn.Dropout):
-            m.p = 0.0
+    # train mode: the head's criterion, backward (every compared config has dropout 0, so
+    # both devices run the same network)
     grads = {}
     losses = {}
     for dev, b in (("cpu", batch), (device, dbatch)):
@@ -165,12 +160,8 @@ def part_equality(args, device) -> dict:
     if device.startswith("cuda"):
         torch.backends.cuda.matmul.allow_tf32 = False
         torch.backends.cudnn.allow_tf32 = False
+    from tqdm import tqdm
     rows = []
-    try:
-        from tqdm import tqdm
-    except ImportError:                                  # progress is optional here
-        def tqdm(x, **_):
-            return x
     for name, cfg, kw in tqdm(configs(args.quick), desc="cpu vs " + device):
         t0 = time.perf_counter()
         try:
@@ -281,6 +272,7 @@ def main(argv=None) -> int:
     out_path = Path(args.json)
     if not out_path.is_absolute():
         out_path = REPO / out_path
+    out_path.parent.mkdir(parents=True, exist_ok=True)
     result = {"device": args.device, "torch": torch.__version__, "python": platform.python_version(),
               "quick": args.quick, "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     if args.device.startswith("cuda"):
@@ -297,7 +289,7 @@ def main(argv=None) -> int:
             result[part] = {"error": f"{type(e).__name__}: {e}"}
             status = 1
         result[part]["part_wall_s"] = round(time.perf_counter() - t0, 1)
-        write_json(out_path, result)
+        atomic_write_json(out_path, result)
     eq = result.get("equality", {})
     if eq.get("failed"):
         status = 1
