@@ -345,6 +345,22 @@ def test_lidar_and_radar_encoders_equal_old_code():
             torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5 * float(y.abs().max()))
 
 
+def test_rows_linear_equals_linear_with_gradients():
+    """The PFN's product with the transposed weight made contiguous: the same values and
+    gradients as F.linear (float64: exact up to the order of the row sums)."""
+    from t2s.models.point_encoders import rows_linear
+    torch.manual_seed(9)
+    x = torch.randn(5000, 9, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(64, 9, dtype=torch.float64, requires_grad=True)
+    probe = torch.randn(5000, 64, dtype=torch.float64)
+    new, ref = rows_linear(x, w), F.linear(x, w)
+    torch.testing.assert_close(new, ref, rtol=1e-12, atol=1e-12)
+    g_new = torch.autograd.grad((new * probe).sum(), [x, w])
+    g_ref = torch.autograd.grad((ref * probe).sum(), [x, w])
+    for a, b in zip(g_new, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-10)
+
+
 # -- heatmap query init: resize, then the 1x1 projection ---------------------------------------
 def old_heatmap_logit(init, feats, text):
     """HeatmapQueryInit's logit of 7de488b: resize(proj(x))."""

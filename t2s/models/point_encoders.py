@@ -196,6 +196,19 @@ class _SegmentMax(torch.autograd.Function):
         return hit.mul_((grad / ties).index_select(0, index)), None, None
 
 
+def rows_linear(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``F.linear(x, weight)`` (no bias) for many rows of few features: ``x (N, Cin)``,
+    ``weight (Cout, Cin)`` -> ``(N, Cout)``.
+
+    The same product; only the layout of the transposed weight differs.  Made contiguous,
+    it has autograd form the weight's gradient as ``x.t() @ grad`` where ``F.linear`` forms
+    ``grad.t() @ x``: both are one long reduction over the N rows, but the second, with its
+    output only Cin = 9 wide, took 116 ms against 18 ms on the LiDAR's 80,000 x 9 point
+    inputs (batch 4, one thread, torch 2.13 CPU; benchmarks/RESULTS.md, issue 13).
+    """
+    return x @ weight.t().contiguous()
+
+
 class _PointBatchNorm(nn.BatchNorm1d):
     """BatchNorm1d over points that falls back to running statistics for < 2 points in training
     (a radar frame can hold a single point in range)."""
@@ -259,7 +272,7 @@ class PillarFeatureNet(nn.Module):
     def forward(self, v: Voxels) -> torch.Tensor:
         x = self.point_inputs(v)  # (N', Cin)
         for i, (lin, norm) in enumerate(zip(self.linears, self.norms)):
-            x = F.relu(norm(lin(x)))  # (N', c or c/2)
+            x = F.relu(norm(rows_linear(x, lin.weight)))  # (N', c or c/2)
             m = scatter_max(x, v.point_voxel, v.num_voxels, v.counts)  # (P, .)
             if i < len(self.linears) - 1:
                 x = torch.cat([x, m[v.point_voxel]], 1)
