@@ -347,7 +347,9 @@ def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny
                 sel = ok.nonzero().squeeze(1)
                 if len(sel):
                     targets.append((b[sel] * ho + ty[sel] // stride) * wo + tx[sel] // stride)
-                    products.append(feats[sel] @ weight[:, :, dy, dx].t())
+                    # index_select, not feats[sel]: its backward is an index_add_ where
+                    # indexing's is an accumulating index_put_, 1.5x slower here (9 taps)
+                    products.append(feats.index_select(0, sel) @ weight[:, :, dy, dx].t())
     if channels_last:
         out = feats.new_zeros(cells + 1, cout)
         for tgt, prod in zip(targets, products):
