@@ -61,7 +61,8 @@ is resumed; one of another run is refused.  The results file holds::
      "runs": {"tsformer/seed0": {... one run ...}}}
 
 Pairs (``PAIRS``): ``tsformer - mafs_sum``, ``lrps_sum - mafs_sum``, ``mafs_spma - mafs_sum``,
-``L+R5 - L``, ``C+L+R5 - L+R5``; differences and intervals from t2s.eval.compare (paired by
+``L+R5 - L``, ``C+L+R5 - L+R5``, and ``tsformer - mafs_spma`` (LRPS against MAFS, both with
+SPMA) and ``tsformer - text_free`` (what the text adds); differences and intervals from t2s.eval.compare (paired by
 seed; a difference is *separated* only when its interval excludes 0).
 
 The run (at least 3 seeds, on a root whose val split is not capped: ``python -m t2s info ROOT``
@@ -187,8 +188,10 @@ PAPER_MAIN = {
     "TSFormer@L+R5": (48.275, 41.044, 63.428), "FUTR3D@C+L+R5": (42.949, 39.017, 58.878),
     "TSFormer@C+L+R5": (51.000, 48.437, 66.499)}
 NOT_BUILT = ("Ges3ViG@L",)
+# the five pairs, then two more: LRPS against MAFS with SPMA on both, and what the
+# text adds to TSFormer (the same model without a text encoder)
 PAIRS = [("tsformer", "mafs_sum"), ("lrps_sum", "mafs_sum"), ("mafs_spma", "mafs_sum"),
-         ("L+R5", "L"), ("C+L+R5", "L+R5")]
+         ("L+R5", "L"), ("C+L+R5", "L+R5"), ("tsformer", "mafs_spma"), ("tsformer", "text_free")]
 METRICS = ("EAA_mAP", "DCA_mAP", "Acc@0.25", "EAA_mAP_needs_R", "Acc@0.25_needs_R",
            "EAA_mAP_no_R", "Acc@0.25_no_R", "EAA_mAP_needs_C", "Acc@0.25_needs_C", "EAA_mAOS",
            "DCA_mAOS")

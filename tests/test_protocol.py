@@ -389,7 +389,9 @@ def test_claims_writes_each_run_at_once_and_a_rerun_skips_the_finished(root, tmp
     assert "model.sampler=lrps" in arm["config"] and "train.max_steps=2" in arm["config"]
     assert saved["arms"]["C+L+R5"]["EAA_mAP"] == arm["EAA_mAP"]
     assert set(saved["paired"]) == {"tsformer - mafs_sum", "lrps_sum - mafs_sum",
-                                    "mafs_spma - mafs_sum", "L+R5 - L", "C+L+R5 - L+R5"}
+                                    "mafs_spma - mafs_sum", "L+R5 - L", "C+L+R5 - L+R5",
+                                    "tsformer - mafs_spma", "tsformer - text_free"}
+    assert saved["paired"]["tsformer - text_free"]["mean"] == pytest.approx(29.25)
     d = saved["paired"]["tsformer - mafs_sum"]
     assert d["mean"] == pytest.approx(10.25) and len(d["ci95"]) == 2
     assert set(saved["paired_needs_radar"]) == set(saved["paired"])
