@@ -617,8 +617,9 @@ def run_all(args, runner=train_and_evaluate) -> dict:
                                                   + (rec.get("wall_s") or {}).get(
                                                       "train_process", 0.0), 1)
             save(path, results, camera_path, main_path)
-        print(f"done {run_key(arm, seed)}: EAA mAP {rec['EAA_mAP']:.2f} in "
-              f"{time.time() - t0:.0f} s", flush=True)
+        print(f"done {run_key(arm, seed)}: EAA mAP {rec['EAA_mAP']:.2f}, "
+              f"{rec.get('train_time_s') or 0:.0f} s of training "
+              f"({time.time() - t0:.0f} s since this command started)", flush=True)
 
     failed = []
 
