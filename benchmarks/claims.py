@@ -62,8 +62,9 @@ is resumed; one of another run is refused.  The results file holds::
 
 Pairs (``PAIRS``): ``tsformer - mafs_sum``, ``lrps_sum - mafs_sum``, ``mafs_spma - mafs_sum``,
 ``L+R5 - L``, ``C+L+R5 - L+R5``, and ``tsformer - mafs_spma`` (LRPS against MAFS, both with
-SPMA) and ``tsformer - text_free`` (what the text adds); differences and intervals from t2s.eval.compare (paired by
-seed; a difference is *separated* only when its interval excludes 0).
+SPMA) and ``tsformer - text_free`` (what the text adds); differences and intervals from
+t2s.eval.compare (paired by seed; a difference is *separated* only when its interval
+excludes 0).
 
 The run (at least 3 seeds, on a root whose val split is not capped: ``python -m t2s info ROOT``
 says so, see benchmarks/RESULTS.md "Split sizes"; the step budget and why: RESULTS.md "The
