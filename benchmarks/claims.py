@@ -485,7 +485,8 @@ def camera_summary(results: dict) -> dict | None:
                                 for k, r in rates.items()},
                 "steps_per_s_by_cpu": {k: _mean_by_cpu(r) for k, r in rates.items()}}
     out = {"protocol": {k: results["protocol"].get(k) for k in
-                        ("steps", "seeds", "preset", "root", "val_frames", "num_gt", "machine")},
+                        ("steps", "seeds", "preset", "root", "val_frames", "num_gt",
+                         "prompt_blind", "machine")},
            "pretrained": side("C", "C+L+R5"), "scratch": side("C_scratch", "C+L+R5_scratch"),
            "configs": {a: arms[a]["config"] for a in ("C", "C_scratch", "C+L+R5", "C+L+R5_scratch",
                                                        "L+R5") if a in arms},
@@ -514,7 +515,8 @@ def main_table_summary(results: dict) -> dict | None:
     if not any(a in arms for a in MAIN_ARMS):
         return None
     out = {"protocol": {k: results["protocol"].get(k) for k in
-                        ("steps", "seeds", "preset", "root", "val_frames", "num_gt", "machine")},
+                        ("steps", "seeds", "preset", "root", "val_frames", "num_gt",
+                         "prompt_blind", "machine")},
            "paired": {}, "not_built": list(NOT_BUILT),
            "paper": {k: {"EAA_mAP": v[0], "EAA_mAOS": v[1], "DCA_mAP": v[2]}
                      for k, v in PAPER_MAIN.items()},
@@ -579,6 +581,7 @@ def protocol_of(args) -> dict:
             "val_frames": check.get("frames"),
             "num_gt": {reg: check.get(reg) for reg in ("EAA", "DCA")},
             "capped": check.get("capped", []),
+            "prompt_blind": check.get("prompt_blind_mAP_3d_R11"),
             "machine": {"platform": platform.platform(), "python": platform.python_version(),
                         "cpus": os.cpu_count(), "device": args.device}}
 
@@ -685,6 +688,8 @@ def main_table_markdown(table: dict) -> list[str]:
             cells = ([_cell(ours["EAA_mAP"]), _cell(ours["DCA_mAP"]), _cell(ours["EAA_mAOS"])]
                      if ours else ["not built" if name in NOT_BUILT else "not run", "", ""])
             lines.append(f"| {row} | {system} | " + " | ".join(cells) + f" | {p} |")
+    blind = blind_sentence(table.get("protocol") or {}).strip()
+    lines += ["", blind] if blind else []
     lines += ["", "TSFormer against the strongest baseline of its row (EAA mAP, paired by seed):",
               "", "| sensors | strongest baseline | TSFormer - it |", "|---|---|---|"]
     for row, d in table["paired"].items():
@@ -707,6 +712,18 @@ def rate_note(runs: dict) -> list:
             + "; ".join(f"{cpu}: {', '.join(sorted(keys))}" for cpu, keys in where.items()) + "."]
 
 
+def blind_sentence(protocol: dict) -> str:
+    """The val split's prompt-blind ceiling (t2s.data.stats.prompt_blind_ceiling) as a sentence
+    for the tables ("" for a root without label_all): every mAP below is read against it."""
+    blind = protocol.get("prompt_blind")
+    if not blind:
+        return ""
+    return (" Prompt-blind ceiling of this val split (every object of a frame given as a "
+            "prediction of score 1, the prompt ignored): "
+            + ", ".join(f"{reg} mAP {v:.1f}" for reg, v in blind.items())
+            + "; a model near it detects well, it need not ground.")
+
+
 def markdown(results: dict, camera: dict | None = None, main: dict | None = None) -> str:
     """The results file as the tables of benchmarks/RESULTS.md: per arm the mean ± sd and 95 %
     interval over seeds, the paired differences with their intervals and verdicts, the goals,
@@ -721,7 +738,8 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
              f"{(pr.get('wall_s') or 0) / 3600:.2f} h. Valid val boxes (EAA / DCA): "
              + ", ".join(f"{c} {((pr.get('num_gt') or {}).get('EAA') or {}).get(c)} / "
                          f"{((pr.get('num_gt') or {}).get('DCA') or {}).get(c)}" for c in CLASSES)
-             + (f"; capped: {', '.join(pr['capped'])}" if pr.get("capped") else "") + ".", "",
+             + (f"; capped: {', '.join(pr['capped'])}" if pr.get("capped") else "") + "."
+             + blind_sentence(pr), "",
              "| arm | seeds | " + " | ".join(c[1] for c in cols) + " | steps/s |",
              "|---|---|" + "---|" * (len(cols) + 1)]
     for name, a in arms.items():

@@ -315,8 +315,9 @@ def test_training_with_every_option_and_the_report_of_gates(root, tmp_path):
 
 
 # -- the split check ------------------------------------------------------------------------------
-def _write_labels(path: Path, rows) -> None:
-    """rows: (class, 2D box height px, camera x, camera z) each."""
+def _write_labels(path: Path, rows, with_score: bool = False) -> None:
+    """rows: (class, 2D box height px, camera x, camera z) each; ``with_score``: the score
+    column (1), as ``label_all`` has it."""
     n = len(rows)
     loc = np.array([[x, 1.5, z] for _, _, x, z in rows], float)
     rot = np.zeros(n)
@@ -325,7 +326,8 @@ def _write_labels(path: Path, rows) -> None:
                     bbox=np.array([[10.0, 10.0, 30.0, 10.0 + h] for _, h, _, _ in rows]),
                     dims_hwl=np.tile([1.6, 1.8, 4.0], (n, 1)), loc=loc, rot=rot,
                     score=np.ones(n))
-    path.write_text(format_labels(labels))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(format_labels(labels, with_score=with_score))
 
 
 def test_split_check_counts_the_valid_boxes_and_names_the_capped(tmp_path, capsys):
@@ -356,6 +358,35 @@ def test_split_check_counts_the_valid_boxes_and_names_the_capped(tmp_path, capsy
     val = valid_boxes(r)["val"]
     assert val["capped"] == [] and "EAA not capped" in format_valid_boxes({"val": val})
 
+
+
+def test_prompt_blind_ceiling_is_the_perfect_map_without_distractors_and_falls_with_them(tmp_path):
+    """Every object of a frame given as a prediction of score 1: with no unreferred objects
+    that is a perfect detector (the split's max mAP); 45 unreferred cars beside 45 referred
+    ones give every recall a precision of 45 / 90, so Car AP 50 and EAA mAP 50 / 3 (no
+    pedestrian or cyclist ground truth: AP 0)."""
+    r = make_tiny_root(tmp_path / "root", n_train=2, n_val=2)
+    lab, every = r / "lidar" / "training" / "label_2", r / "lidar" / "training" / "label_all"
+    referred = {"00002": [("Car", 60.0, 0.0, 10.0)] * 30, "00003": [("Car", 45.0, 1.0, 20.0)] * 15}
+    for fid in ("00000", "00001"):
+        _write_labels(every / f"{fid}.txt", [], with_score=True)
+    for fid, rows in referred.items():
+        _write_labels(lab / f"{fid}.txt", rows)
+        _write_labels(every / f"{fid}.txt", rows, with_score=True)
+    val = valid_boxes(r)["val"]
+    assert val["prompt_blind_mAP_3d_R11"]["EAA"] == pytest.approx(val["max_mAP_3d_R11"]["EAA"])
+    assert val["max_mAP_3d_R11"]["EAA"] == pytest.approx(100 / 3)
+    # the distractors: as many cars again, far from the referred ones (no overlap)
+    _write_labels(every / "00002.txt", referred["00002"] + [("Car", 60.0, 6.0, 30.0)] * 30,
+                  with_score=True)
+    _write_labels(every / "00003.txt", referred["00003"] + [("Car", 45.0, -6.0, 40.0)] * 15,
+                  with_score=True)
+    check = valid_boxes(r)
+    assert check["val"]["prompt_blind_mAP_3d_R11"]["EAA"] == pytest.approx(50 / 3)
+    assert "prompt-blind ceiling (every object found, the prompt ignored): EAA 16.7" \
+        in format_valid_boxes(check)
+    (every / "00003.txt").unlink()          # a root without label_all for every frame: none
+    assert "prompt_blind_mAP_3d_R11" not in valid_boxes(r)["val"]
 
 # -- claims.py ------------------------------------------------------------------------------------
 def _claims():
@@ -524,6 +555,11 @@ def test_claims_main_table_arms_and_file(root, tmp_path):
     assert "| L | Ges3ViG | not built |" in text and "| R5 | CenterPoint | 30.5 ± 0.7" in text
     full = claims.markdown(json.loads((tmp_path / "claims.json").read_text()), None, table)
     assert "Main table:" in full and "| C+L+R5 | FUTR3D | 35.5 ± 0.7" in full
+    # the val split's prompt-blind ceiling goes with every table (this root has no label_all)
+    assert table["protocol"]["prompt_blind"] is None and "Prompt-blind" not in full
+    table["protocol"]["prompt_blind"] = {"EAA": 13.4, "DCA": 13.1}
+    assert "the prompt ignored): EAA mAP 13.4, DCA mAP 13.1" in \
+        "\n".join(claims.main_table_markdown(table))
 
 
 def test_claims_a_failed_run_does_not_stop_the_others(root, tmp_path):

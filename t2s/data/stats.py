@@ -11,7 +11,12 @@ object of every labelled frame counts once (test frames without labels add nothi
 scores (Car, Pedestrian, Cyclist after its 40 px height rule, in the root's own pixels, and
 for the DCA its corridor), counted by :func:`t2s.eval.vod_protocol.evaluate_vod` itself, and
 which (region, class) pairs hold fewer than 41 of them: there even a perfect detector's AP
-is capped below 100 (:func:`t2s.eval.vod_protocol.perfect_ap`).
+is capped below 100 (:func:`t2s.eval.vod_protocol.perfect_ap`).  On a root with the
+``label_all`` sidecar (every labelled object of a frame, as our synthetic benchmark writes
+it) it also gives the split's *prompt-blind ceiling*: the mAP of a detector that ignores the
+prompt and finds every object perfectly (every ``label_all`` box as a prediction of score 1,
+against the referred ``label_2`` boxes).  A grounding result near that number is detection,
+not grounding.
 """
 from __future__ import annotations
 
@@ -179,9 +184,12 @@ def valid_boxes(root, limit=None, regions=("EAA", "DCA")) -> dict:
     vr = _as_root(root)
     min_height = MIN_HEIGHT * vr.pixel_scale
     per_split: dict = {s: [] for s in vr.splits}
+    blind: dict = {s: [] for s in vr.splits}         # label_all of the labelled frames
     for fid, split in _frame_ids(vr, None, limit):
         labels, has = vr.read_referred_labels(fid, split)
         per_split[split].append(labels if has else None)
+        if has:
+            blind[split].append(vr.read_all_labels(fid, split))
     out = {}
     for split, frames in per_split.items():
         gt = [lab for lab in frames if lab is not None]
@@ -194,8 +202,21 @@ def valid_boxes(root, limit=None, regions=("EAA", "DCA")) -> dict:
                                if entry[reg][c] < UNCAPPED_GT]
             entry["max_mAP_3d_R11"] = {reg: sum(perfect_ap(entry[reg][c])[0] for c in CLASSES)
                                        / len(CLASSES) for reg in regions}
+            if blind[split] and all(b is not None for b in blind[split]):
+                entry["prompt_blind_mAP_3d_R11"] = prompt_blind_ceiling(
+                    gt, blind[split], regions, min_height)
         out[split] = entry
     return out
+
+
+def prompt_blind_ceiling(referred, every, regions=("EAA", "DCA"), min_height=MIN_HEIGHT) -> dict:
+    """``{region: mAP (R11, %)}`` of a prompt-blind perfect detector: each frame's ``every``
+    labels (all its objects; their score column, 1 in ``label_all``) as predictions against
+    its ``referred`` labels.  The referred objects are found exactly and every other object
+    of their classes is a false positive of the same score, so the ceiling falls as a frame
+    holds more unreferred objects of the referred classes."""
+    res = evaluate_vod(list(referred), list(every), regions=regions, min_height=min_height)
+    return {reg: float(res[reg]["mAP_3d_R11"]) for reg in regions}
 
 
 def format_valid_boxes(check: dict, min_height: float | None = None) -> str:
@@ -215,6 +236,10 @@ def format_valid_boxes(check: dict, min_height: float | None = None) -> str:
                    f"{e['max_mAP_3d_R11']['EAA']:.1f} R11)" if capped["EAA"] else "EAA not capped")
         if capped["DCA"]:
             verdict += f"; DCA capped: {', '.join(capped['DCA'])}"
+        blind = e.get("prompt_blind_mAP_3d_R11")
+        if blind:
+            verdict += ("; prompt-blind ceiling (every object found, the prompt ignored): "
+                        + " / ".join(f"{reg} {v:.1f}" for reg, v in blind.items()) + " mAP")
         lines.append(f"{head}: {counts}; {verdict}")
     return "\n".join(lines)
 

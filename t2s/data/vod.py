@@ -357,6 +357,13 @@ class VoDRoot:
                             f"label file is missing (only test frames may lack labels)")
         return read_labels(p, check_alpha=True), True
 
+    def read_all_labels(self, frame_id, split=None) -> Labels | None:
+        """Every labelled object of a frame (the ``label_all`` sidecar of our synthetic
+        benchmark, referred or not, score 1), or None where the root has none."""
+        fid = frame_id_str(frame_id)
+        p = self._find_meta(split or self.split_of(fid), "label_all", fid, ".txt")
+        return read_labels(p, check_alpha=True) if p is not None else None
+
     # ----------------------------------------------------------------- frame
     def frame(self, frame_id, split=None) -> Frame:
         fid = frame_id_str(frame_id)
@@ -386,9 +393,8 @@ class VoDRoot:
         boxes = camera_labels_to_lidar_boxes(labels.loc, labels.dims_hwl, labels.rot, T_lc)
 
         all_labels = all_boxes = objects = cues = meaning = None
-        p = self._find_meta(split, "label_all", fid, ".txt")
-        if p is not None:
-            all_labels = read_labels(p, check_alpha=True)
+        all_labels = self.read_all_labels(fid, split)
+        if all_labels is not None:
             all_boxes = camera_labels_to_lidar_boxes(all_labels.loc, all_labels.dims_hwl,
                                                      all_labels.rot, T_lc)
         p = self._find_meta(split, "objects", fid, ".json")
