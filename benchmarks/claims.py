@@ -460,9 +460,18 @@ def _mean_by_cpu(rates: list) -> dict:
     return {cpu: round(sum(v) / len(v), 3) for cpu, v in groups.items()}
 
 
-def _rate_cell(by_cpu: dict) -> str:
-    """Mean steps/s, per CPU model where the runs ran on more than one."""
-    return " / ".join(f"{v:.2f}" + (f" ({cpu})" if len(by_cpu) > 1 else "")
+def _short_cpu(cpu: str) -> str:
+    """``Intel(R) Xeon(R) Processor @ 2.60GHz`` -> ``Intel Xeon``: the CPU's family."""
+    if "(R)" not in cpu:  # "AMD EPYC", "CPU not recorded": already short
+        return cpu
+    words = [w.replace("(R)", "").replace("(TM)", "") for w in cpu.split()]
+    return " ".join(w for w in words[:2] if w) or cpu
+
+
+def _rate_cell(by_cpu: dict, name_cpu: bool = False) -> str:
+    """Mean steps/s, per CPU model where the runs ran on more than one (or always)."""
+    named = name_cpu or len(by_cpu) > 1
+    return " / ".join(f"{v:.2f}" + (f" ({_short_cpu(cpu)})" if named else "")
                       for cpu, v in by_cpu.items()) or "-"
 
 
@@ -763,19 +772,20 @@ def markdown(results: dict, camera: dict | None = None, main: dict | None = None
         lines.append(f"- {g['goal']}: {met} (value {json.dumps(g['value'])})")
     if camera:
         lines += ["", "Camera (EAA mAP; colour = C+L+R5's Acc@0.25 on prompts needing the "
-                  "camera):", "", "| camera | C | C+L+R5 | colour Acc@0.25 | steps/s C / C+L+R5 |",
-                  "|---|---|---|---|---|"]
+                  "camera):", "", "| camera | C | C+L+R5 | colour Acc@0.25 | steps/s, C | "
+                  "steps/s, C+L+R5 |", "|---|---|---|---|---|---|"]
         for side in ("pretrained", "scratch"):
             c = camera[side]
             r = c.get("steps_per_s_by_cpu") or {}
             lines.append(f"| {side} | {_cell(c['C'])} | {_cell(c['C+L+R5'])} | "
-                         f"{_cell(c['colour_Acc@0.25'])} | {_rate_cell(r.get('C') or {})} / "
-                         f"{_rate_cell(r.get('C+L+R5') or {})} |")
+                         f"{_cell(c['colour_Acc@0.25'])} | {_rate_cell(r.get('C') or {}, True)} | "
+                         f"{_rate_cell(r.get('C+L+R5') or {}, True)} |")
         lines += ["", "| pair | EAA mAP | Acc@0.25, needs C |", "|---|---|---|"]
         for a, b in CAMERA_PAIRS:
             key = f"{a} - {b}"
             lines.append(f"| {key} | {_pair_cell(camera['paired']['EAA_mAP'].get(key))} | "
                          f"{_pair_cell(camera['paired']['Acc@0.25_needs_C'].get(key))} |")
+        lines.append("")
         for g in camera["goals"]:
             met = {True: "met", False: "not met", None: "not yet measured"}[g["met"]]
             lines.append(f"- {g['goal']}: {met}")
