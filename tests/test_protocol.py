@@ -505,7 +505,10 @@ def test_claims_camera_arms_write_the_camera_comparison(root, tmp_path):
     mixed["runs"]["tsformer/seed0"]["cpu"] = "CPU X"
     table = claims.markdown(mixed, claims.camera_summary(mixed))
     assert "| 2.00 (CPU X) / 0.50 (CPU not recorded) |" in table        # rate per CPU
-    assert "| 0.50 / 2.00 (CPU X) / 0.50 (CPU not recorded) |" in table  # C / C+L+R5 (= tsformer)
+    # the camera table: C's rate, then C+L+R5's (= tsformer's), each naming its CPUs
+    assert "| 0.50 (CPU not recorded) | 2.00 (CPU X) / 0.50 (CPU not recorded) |" in table
+    assert claims._short_cpu("Intel(R) Xeon(R) Processor @ 2.60GHz") == "Intel Xeon"
+    assert claims._short_cpu("AMD EPYC") == "AMD EPYC"
     # without a camera arm no camera file is written
     plain = claims.parse_args([a for a in argv if a != "--camera"][:-1] + [
         str(tmp_path / "none.json")] + ["--results", str(tmp_path / "plain.json")])
