@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import copy
 
+import pytest
+
 import torch
 import torch.nn.functional as F
 
 from t2s.models.point_encoders import (LidarEncoder, RadarEncoder, scatter_max, sparse_conv2d,
                                       voxelize)
-from t2s.models.deform_attn import flatten_maps, ms_deform_attn, ms_deform_attn_maps
+from t2s.models.deform_attn import flatten_maps, ms_deform_attn, ms_deform_attn_maps, tap
 from t2s.models.samplers import DeformBranch, SamplerContext, anchor_2d, build_sampler
 
 F64 = dict(rtol=1e-10, atol=1e-10)
@@ -157,6 +159,37 @@ def test_tapped_maps_gradcheck():
                 + ms_deform_attn_maps(ms, w, bb, loc2, attn, gs) + ms[0].sum())
 
     assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("ratio", [0.0, float("inf")])
+def test_either_order_gives_the_same_attention_and_gradients(monkeypatch, ratio):
+    """project_first's choice (every level projected first at ratio 0, every level sampled
+    first at ratio inf; the default mixes them) changes the cost, never the value: values
+    against the reference and gradcheck through tapped maps sampled twice."""
+    import t2s.models.deform_attn as da
+    monkeypatch.setattr(da, "PROJECT_FIRST_RATIO", ratio)
+    shapes, b, c, hh, nq, npt = [(4, 5), (2, 3)], 2, 4, 2, 3, 2
+    assert [da.project_first(hh, nq, npt, h, w) for h, w in shapes] == [ratio == 0.0] * 2
+    maps = _maps(shapes, b, c, torch.float64, grad=True)
+    loc, attn = _locs(b, nq, hh, len(shapes), npt, torch.float64)
+    loc2, _ = _locs(b, nq, hh, len(shapes), npt, torch.float64, seed=7)
+    g = torch.Generator().manual_seed(3)
+    weight = torch.randn(c, c, generator=g, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(c, generator=g, dtype=torch.float64, requires_grad=True)
+    flat, _ = flatten_maps(maps)
+    value = (flat @ weight.T + bias).view(b, -1, hh, c // hh)
+    torch.testing.assert_close(ms_deform_attn_maps(maps, weight, bias, loc, attn),
+                               ms_deform_attn(value, shapes, loc, attn), **F64)
+    loc.requires_grad_(True)
+    attn.requires_grad_(True)
+
+    def fn(m0, m1, w, bb, lc, a):
+        pairs = [tap(m0 * 1.0), tap(m1)]
+        ms, gs = [p[0] for p in pairs], [p[1] for p in pairs]
+        return (ms_deform_attn_maps(ms, w, bb, lc, a, gs) * 2
+                + ms_deform_attn_maps(ms, w, bb, loc2, a, gs))
+
+    assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc, attn), eps=1e-6, atol=1e-6)
 
 
 def test_deform_branch_equals_old_code_float32_with_gradients():

@@ -29,6 +29,9 @@ import torch.nn.functional as F
 from torch import nn
 
 
+PROJECT_FIRST_RATIO = 8.0   # see project_first
+
+
 def _shapes_list(spatial_shapes) -> list[tuple[int, int]]:
     if torch.is_tensor(spatial_shapes):
         spatial_shapes = spatial_shapes.tolist()
@@ -163,23 +166,47 @@ def ms_deform_attn_maps(maps: list[torch.Tensor], weight: torch.Tensor, bias: to
     grids = (2.0 * sampling_locations - 1.0).permute(3, 0, 2, 1, 4, 5).reshape(nl, b, hh * nq, npt, 2)
     attn = attention_weights.permute(3, 0, 2, 1, 4).reshape(nl, b, 1, hh * nq, npt)
     z = None                                        # (B, C, Hh * Nq): weighted raw samples
+    u = None                                        # (B, Hh * Nq): their in-range kernel mass
+    dense = None                                    # (B, Hh, Nq, Dh): levels projected first
     for lvl, m in enumerate(maps):
         g = grids[lvl].to(m.dtype)
+        h, w = int(m.shape[-2]), int(m.shape[-1])
+        if project_first(hh, nq, npt, h, w):
+            # v = W m + b at every position, sampled per head: (B*Hh, Dh, Nq, P)
+            v = F.conv2d(m, weight.view(hh * dh, cin, 1, 1), bias).reshape(b * hh, dh, h, w)
+            s = F.grid_sample(v, g.reshape(b * hh, nq, npt, 2), mode="bilinear",
+                              padding_mode="zeros", align_corners=False)
+            dl = (s * attn[lvl].reshape(b * hh, 1, nq, npt)).sum(-1)             # (B*Hh, Dh, Nq)
+            dl = dl.view(b, hh, dh, nq).transpose(2, 3)                          # (B, Hh, Nq, Dh)
+            dense = dl if dense is None else dense + dl
+            continue
         s = (_Sample.apply(m, g, grads[lvl]) if grads is not None else
              F.grid_sample(m, g, mode="bilinear", padding_mode="zeros", align_corners=False))
         # s: (B, C, Hh * Nq, P)
         zl = (s * attn[lvl]).sum(-1)
         z = zl if z is None else z + zl
-    wh = weight.view(hh, dh, cin)
-    out = torch.matmul(z.view(b, cin, hh, nq).permute(0, 2, 3, 1), wh.transpose(1, 2))  # (B,Hh,Nq,Dh)
-    if bias is not None:
-        u = None                                    # (B, Hh * Nq): weighted in-range kernel mass
-        for lvl, m in enumerate(maps):
-            k = _in_map_mass(grids[lvl].to(m.dtype), m.shape[-2], m.shape[-1])  # (B, Hh*Nq, P)
-            ul = (k * attn[lvl][:, 0]).sum(-1)
+        if bias is not None:
+            ul = (_in_map_mass(g, h, w) * attn[lvl][:, 0]).sum(-1)               # (B, Hh * Nq)
             u = ul if u is None else u + ul
-        out = out + u.view(b, hh, nq, 1) * bias.view(1, hh, 1, dh)
+    out = dense
+    if z is not None:
+        wh = weight.view(hh, dh, cin)
+        sf = torch.matmul(z.view(b, cin, hh, nq).permute(0, 2, 3, 1), wh.transpose(1, 2))
+        if u is not None:                                                        # (B,Hh,Nq,Dh)
+            sf = sf + u.view(b, hh, nq, 1) * bias.view(1, hh, 1, dh)
+        out = sf if out is None else out + sf
     return out.permute(0, 2, 1, 3).reshape(b, nq, hh * dh)
+
+
+def project_first(heads: int, queries: int, points: int, h: int, w: int) -> bool:
+    """Which order :func:`ms_deform_attn_maps` computes a level in (the same value either
+    way): sampling the raw ``C``-channel map for every head costs ``Hh * Nq * P * C`` bilinear
+    reads (forward and backward), projecting the map first ``H * W * C * C`` multiply-adds (a
+    matrix product, far cheaper per operation) and then ``Nq * P * C`` reads. Dense queries
+    (BEVFormer's grid of BEV queries into the camera and into the BEV map itself) project
+    first; a decoder's few hundred queries into large maps sample first. The rule:
+    ``Hh * Nq * P > PROJECT_FIRST_RATIO * H * W``."""
+    return heads * queries * points > PROJECT_FIRST_RATIO * h * w
 
 
 def _in_map_mass(grid: torch.Tensor, h: int, w: int) -> torch.Tensor:
