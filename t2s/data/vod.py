@@ -392,7 +392,7 @@ class VoDRoot:
         labels, has_labels = self.read_referred_labels(fid, split)
         boxes = camera_labels_to_lidar_boxes(labels.loc, labels.dims_hwl, labels.rot, T_lc)
 
-        all_labels = all_boxes = objects = cues = meaning = None
+        all_boxes = objects = cues = meaning = None
         all_labels = self.read_all_labels(fid, split)
         if all_labels is not None:
             all_boxes = camera_labels_to_lidar_boxes(all_labels.loc, all_labels.dims_hwl,
