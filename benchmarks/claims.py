@@ -43,7 +43,10 @@ Each (arm, seed) trains with ``python -m t2s train`` into ``OUT/<arm>/seed<S>`` 
 evaluated on the val split (``python -m t2s evaluate``); its numbers are written into the
 results file at once (atomically), so a partial run is readable and a rerun skips every run
 already there.  A run folder that holds a checkpoint of the same run (``claims_run.json``)
-is resumed; one of another run is refused.  The results file holds::
+is resumed; one of another run is refused.  Several commands may share one results file
+(e.g. one per row of the main table, run side by side): each merges its records into the
+file under a lock, and skips a run that another is training or has recorded.  The results
+file holds::
 
     {"protocol": {"steps": N, "seeds": [...], "val_frames": N, "preset", "root",
                   "query_init", "shared": "overrides of every arm", "configs": {arm: "..."},
@@ -92,11 +95,13 @@ import json
 import os
 import platform
 import shlex
+import fcntl
 import subprocess
 import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -608,8 +613,45 @@ def todo(results: dict, arms, seeds) -> list:
             if run_key(a, s) not in results["runs"]]
 
 
+@contextmanager
+def _file_lock(path: Path):
+    """An exclusive ``flock`` on ``path`` (created if missing) while the block runs."""
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
+def _try_run_lock(path: Path):
+    """The open lock file of one run, held by this process until closed, or None where
+    another process (a second claims.py) holds it: that run is being trained there."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f = open(path, "a")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
+def merge_recorded(results: dict, path: Path) -> None:
+    """Take in the runs another claims.py has written to ``path`` since this one read it (a
+    run already held here wins) and recount ``protocol.wall_s`` over all the runs."""
+    if path.exists():
+        for key, rec in json.loads(path.read_text()).get("runs", {}).items():
+            results["runs"].setdefault(key, rec)
+    results["protocol"]["wall_s"] = round(sum(
+        (rec.get("wall_s") or {}).get("train_process", 0.0)
+        for rec in results["runs"].values()), 1)
+
+
 def run_all(args, runner=train_and_evaluate) -> dict:
-    """Every missing (arm, seed) of ``args``; the results file is rewritten after each."""
+    """Every missing (arm, seed) of ``args``; the results file is rewritten after each.
+
+    Several of these may run at once on one results file (say, one per row of the main
+    table): each record is merged into what the file holds at that moment, under a lock
+    file beside it (``<results>.lock``), and a run that another process is training (its
+    ``OUT/<arm>/seed<S>.lock`` is held) or has finished is skipped here."""
     path = Path(args.results)
     results = load_results(path, protocol_of(args))
     if results["protocol"]["capped"]:
@@ -619,31 +661,47 @@ def run_all(args, runner=train_and_evaluate) -> dict:
     jobs = todo(results, args.arms, args.seeds)
     print(f"{len(jobs)} runs to do, {len(results['runs'])} already in {path}", flush=True)
     camera_path, main_path = Path(args.camera_results), Path(args.main_table_results)
-    save(path, results, camera_path, main_path)
+    file_lock = path.with_name(path.name + ".lock")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _lock, _file_lock(file_lock):
+        merge_recorded(results, path)
+        save(path, results, camera_path, main_path)
     t0 = time.time()
 
     def one(arm, seed):
         rec = runner(arm, seed, args)
-        with _lock:
+        with _lock, _file_lock(file_lock):
+            merge_recorded(results, path)
             results["runs"][run_key(arm, seed)] = rec
-            results["protocol"]["wall_s"] = round(results["protocol"].get("wall_s", 0.0)
-                                                  + (rec.get("wall_s") or {}).get(
-                                                      "train_process", 0.0), 1)
+            merge_recorded(results, path)          # wall_s with this run
             save(path, results, camera_path, main_path)
         print(f"done {run_key(arm, seed)}: EAA mAP {rec['EAA_mAP']:.2f}, "
               f"{rec.get('train_time_s') or 0:.0f} s of training "
               f"({time.time() - t0:.0f} s since this command started)", flush=True)
 
-    failed = []
+    failed, elsewhere = [], []
 
     def guarded(arm, seed):
         # one run's failure (a refused folder, a crashed training) is reported and the other
         # runs go on; the experiment ends with an error naming every failed run
+        key = run_key(arm, seed)
+        with _lock, _file_lock(file_lock):
+            merge_recorded(results, path)
+        if key in results["runs"]:
+            print(f"skipped {key}: recorded meanwhile by another claims.py", flush=True)
+            return
+        held = _try_run_lock(Path(args.out) / arm / f"seed{seed}.lock")
+        if held is None:
+            elsewhere.append(key)
+            print(f"skipped {key}: being trained by another claims.py", flush=True)
+            return
         try:
             one(arm, seed)
         except (Exception, SystemExit) as exc:  # noqa: BLE001 - reported below, run by run
-            failed.append(f"{run_key(arm, seed)}: {exc}")
-            print(f"failed {run_key(arm, seed)}: {exc}", flush=True)
+            failed.append(f"{key}: {exc}")
+            print(f"failed {key}: {exc}", flush=True)
+        finally:
+            held.close()
 
     if args.jobs <= 1:
         for arm, seed in jobs:
@@ -655,6 +713,9 @@ def run_all(args, runner=train_and_evaluate) -> dict:
     if failed:
         raise SystemExit(f"error: {len(failed)} of {len(jobs)} runs failed (the others are in "
                          f"{path}):\n  " + "\n  ".join(failed))
+    if elsewhere:
+        print(f"{len(elsewhere)} runs left to the other claims.py: {', '.join(elsewhere)}",
+              flush=True)
     return summarise(results)
 
 

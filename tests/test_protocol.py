@@ -439,6 +439,39 @@ def test_claims_writes_each_run_at_once_and_a_rerun_skips_the_finished(root, tmp
         claims.run_all(claims.parse_args([*argv[:3], "3", *argv[4:]]), runner=fake)
 
 
+def test_two_claims_runs_on_one_results_file_keep_each_others_runs(root, tmp_path):
+    """A second claims.py started while the first trains: it skips the run being trained
+    there (its run lock), trains the others, and neither overwrites the other's records."""
+    claims = _claims()
+    results = tmp_path / "claims.json"
+    base = ["--root", str(root), "--steps", "2", "--seeds", "0", "--preset", "tiny",
+            "--out", str(tmp_path / "runs"), "--results", str(results)]
+    calls = []
+
+    def rec(v):
+        return {m: v for m in claims.METRICS} | {"steps": 2, "train_time_s": 1.0,
+                                                 "wall_s": {"train_process": 2.0}}
+
+    def second(arm, seed, args):
+        calls.append(("second", arm))
+        return rec(10.0)
+
+    def first(arm, seed, args):
+        calls.append(("first", arm))
+        if arm == "tsformer":        # the other command starts while this one trains tsformer
+            claims.run_all(claims.parse_args([*base, "--arms", "tsformer", "L", "mafs_sum"]),
+                           runner=second)
+        return rec(30.0)
+
+    claims.run_all(claims.parse_args([*base, "--arms", "tsformer", "mafs_sum"]), runner=first)
+    assert calls == [("first", "tsformer"), ("second", "L"), ("second", "mafs_sum")]
+    saved = json.loads(results.read_text())
+    assert {k: v["EAA_mAP"] for k, v in saved["runs"].items()} == {
+        "tsformer/seed0": 30.0, "L/seed0": 10.0, "mafs_sum/seed0": 10.0}
+    assert saved["protocol"]["wall_s"] == 6.0
+    assert saved["arms"]["L"]["EAA_mAP"] == [10.0]
+
+
 @pytest.mark.slow
 def test_claims_end_to_end_at_a_tiny_size(root, tmp_path):
     claims = _claims()
