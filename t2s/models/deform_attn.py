@@ -51,17 +51,18 @@ def ms_deform_attn(value: torch.Tensor, spatial_shapes, sampling_locations: torc
         raise ValueError(f"sampling_locations has {nl} levels, spatial_shapes {len(shapes)}")
     per_level = value.split([h * w for h, w in shapes], dim=1)
     grids = 2.0 * sampling_locations - 1.0                                  # (B, Nq, Hh, L, P, 2)
-    samples = []
+    out = None                                                          # (B*Hh, Dh, Nq)
     for lvl, (h, w) in enumerate(shapes):
         # (B, HW, Hh, Dh) -> (B*Hh, Dh, H, W)
         v = per_level[lvl].permute(0, 2, 3, 1).reshape(b * hh, dh, h, w)
         # (B, Nq, Hh, P, 2) -> (B*Hh, Nq, P, 2)
         g = grids[:, :, :, lvl].transpose(1, 2).reshape(b * hh, nq, npt, 2)
-        samples.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros",
-                                     align_corners=False))             # (B*Hh, Dh, Nq, P)
-    sampled = torch.stack(samples, dim=-2).flatten(-2)                  # (B*Hh, Dh, Nq, L*P)
-    w = attention_weights.transpose(1, 2).reshape(b * hh, 1, nq, nl * npt)
-    out = (sampled * w).sum(-1)                                         # (B*Hh, Dh, Nq)
+        smp = F.grid_sample(v, g, mode="bilinear", padding_mode="zeros",
+                            align_corners=False)                        # (B*Hh, Dh, Nq, P)
+        wl = attention_weights[:, :, :, lvl].transpose(1, 2).reshape(b * hh, 1, nq, npt)
+        # the levels' weighted sums added one by one (no stacked copy of every sample)
+        ol = (smp * wl).sum(-1)                                         # (B*Hh, Dh, Nq)
+        out = ol if out is None else out + ol
     return out.view(b, hh * dh, nq).transpose(1, 2).contiguous()        # (B, Nq, Hh*Dh)
 
 
