@@ -139,37 +139,17 @@ def test_sample_then_project_gradcheck():
     assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc, attn), eps=1e-6, atol=1e-6)
 
 
-def test_tapped_maps_gradcheck():
+@pytest.mark.parametrize("ratio", [None, 0.0, float("inf")])
+def test_tapped_maps_gradcheck(monkeypatch, ratio):
     """Every sampling of a tapped map adds into one gradient buffer: gradcheck with the map
-    sampled twice (two decoder layers)."""
-    from t2s.models.deform_attn import tap
-    shapes, b, c, hh, nq, npt = [(4, 5), (2, 3)], 1, 4, 2, 2, 2
-    maps = _maps(shapes, b, c, torch.float64, grad=True)
-    loc, attn = _locs(b, nq, hh, len(shapes), npt, torch.float64)
-    loc2, _ = _locs(b, nq, hh, len(shapes), npt, torch.float64, seed=7)
-    g = torch.Generator().manual_seed(3)
-    weight = torch.randn(c, c, generator=g, dtype=torch.float64, requires_grad=True)
-    bias = torch.randn(c, generator=g, dtype=torch.float64, requires_grad=True)
-    loc.requires_grad_(True)
-
-    def fn(m0, m1, w, bb, lc):
-        pairs = [tap(m0 * 1.0), tap(m1)]             # a tapped non-leaf and a tapped leaf
-        ms, gs = [p[0] for p in pairs], [p[1] for p in pairs]
-        return (ms_deform_attn_maps(ms, w, bb, lc, attn, gs) * 2
-                + ms_deform_attn_maps(ms, w, bb, loc2, attn, gs) + ms[0].sum())
-
-    assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc), eps=1e-6, atol=1e-6)
-
-
-@pytest.mark.parametrize("ratio", [0.0, float("inf")])
-def test_either_order_gives_the_same_attention_and_gradients(monkeypatch, ratio):
-    """project_first's choice (every level projected first at ratio 0, every level sampled
-    first at ratio inf; the default mixes them) changes the cost, never the value: values
-    against the reference and gradcheck through tapped maps sampled twice."""
+    sampled twice (two decoder layers). ``project_first`` changes the cost, never the value:
+    the same check with every level projected first (ratio 0) and sampled first (inf)."""
     import t2s.models.deform_attn as da
-    monkeypatch.setattr(da, "PROJECT_FIRST_RATIO", ratio)
-    shapes, b, c, hh, nq, npt = [(4, 5), (2, 3)], 2, 4, 2, 3, 2
-    assert [da.project_first(hh, nq, npt, h, w) for h, w in shapes] == [ratio == 0.0] * 2
+    if ratio is not None:
+        monkeypatch.setattr(da, "PROJECT_FIRST_RATIO", ratio)
+    shapes, b, c, hh, nq, npt = [(4, 5), (2, 3)], 1, 4, 2, 2, 2
+    if ratio is not None:
+        assert [da.project_first(hh, nq, npt, h, w) for h, w in shapes] == [ratio == 0.0] * 2
     maps = _maps(shapes, b, c, torch.float64, grad=True)
     loc, attn = _locs(b, nq, hh, len(shapes), npt, torch.float64)
     loc2, _ = _locs(b, nq, hh, len(shapes), npt, torch.float64, seed=7)
@@ -184,10 +164,10 @@ def test_either_order_gives_the_same_attention_and_gradients(monkeypatch, ratio)
     attn.requires_grad_(True)
 
     def fn(m0, m1, w, bb, lc, a):
-        pairs = [tap(m0 * 1.0), tap(m1)]
+        pairs = [tap(m0 * 1.0), tap(m1)]             # a tapped non-leaf and a tapped leaf
         ms, gs = [p[0] for p in pairs], [p[1] for p in pairs]
         return (ms_deform_attn_maps(ms, w, bb, lc, a, gs) * 2
-                + ms_deform_attn_maps(ms, w, bb, loc2, a, gs))
+                + ms_deform_attn_maps(ms, w, bb, loc2, a, gs) + ms[0].sum())
 
     assert torch.autograd.gradcheck(fn, (*maps, weight, bias, loc, attn), eps=1e-6, atol=1e-6)
 
