@@ -558,8 +558,14 @@ def main_table_summary(results: dict) -> dict | None:
               for r in MAIN_ROWS]
     ahead = [bool((d.get("ci95") or [0])[0] > 0) if d.get("ci95") else None
              for d in out["paired"].values()]
-    futr, l_best = arms.get("FUTR3D@C+L+R5"), [arms[n] for n in ("TPCNet@L", "TSFormer@L")
-                                               if n in arms]
+    # FUTR3D's all-sensor gain over the best L-only system (every "@L" row, TSFormer's too):
+    # "little" read as no gain separated above 0 (paired by seed)
+    l_only = [n for n in MAIN_NAMES if n.endswith("@L") and n in arms
+              and all(x is not None for x in arms[n]["EAA_mAP"])]
+    l_best = max(l_only, key=lambda n: mean(arms[n]["EAA_mAP"])) if l_only else None
+    gain = (paired(arms, "EAA_mAP", [("FUTR3D@C+L+R5", l_best)]).get(f"FUTR3D@C+L+R5 - {l_best}")
+            if l_best else None)
+    gain_ci = (gain or {}).get("ci95")
     out["goals"] = [
         {"goal": "TSFormer ahead of the strongest baseline in every row (interval above 0)",
          "value": {r: d.get("ci95") for r, d in out["paired"].items()},
@@ -567,10 +573,11 @@ def main_table_summary(results: dict) -> dict | None:
         {"goal": "TSFormer monotone as sensors are added (mean EAA mAP over R5, C, C+R5, L, "
                  "L+R5, C+L+R5)", "value": series,
          "met": None if None in series else all(a <= b for a, b in zip(series, series[1:]))},
-        {"goal": "FUTR3D's C+L+R5 gains little over the L-only systems (its mean minus the "
-                 "best L-only mean)",
-         "value": None if not futr or not l_best else
-         mean(futr["EAA_mAP"]) - max(mean(x["EAA_mAP"]) for x in l_best), "met": None},
+        {"goal": "FUTR3D's C+L+R5 gains little over the L-only systems (FUTR3D@C+L+R5 minus "
+                 "the best L-only system, paired by seed: no gain separated above 0)",
+         "value": None if not gain else {"vs": l_best, "mean": gain.get("mean"),
+                                         "ci95": gain_ci},
+         "met": None if gain_ci is None else bool(gain_ci[0] <= 0)},
     ]
     return out
 

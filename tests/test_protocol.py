@@ -587,6 +587,10 @@ def test_claims_main_table_arms_and_file(root, tmp_path):
     assert table["paired"]["R5"]["mean"] == pytest.approx(10.0)
     assert table["paper"]["TSFormer@C+L+R5"]["EAA_mAP"] == 51.0
     assert table["goals"][0]["met"] is True
+    # FUTR3D@C+L+R5 (35, 36) against the best L-only system, TSFormer@L (the L arm: 35, 36)
+    assert table["goals"][2]["value"]["vs"] == "TSFormer@L"
+    assert table["goals"][2]["value"]["mean"] == pytest.approx(0.0)
+    assert table["goals"][2]["met"] is True
     text = "\n".join(claims.main_table_markdown(table))
     assert "| L | Ges3ViG | not built |" in text and "| R5 | CenterPoint | 30.5 ± 0.7" in text
     full = claims.markdown(json.loads((tmp_path / "claims.json").read_text()), None, table)
