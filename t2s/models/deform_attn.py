@@ -18,7 +18,10 @@ projecting the (attention-weighted) samples equals projecting every map position
 the projected values -- but only ``B * Hh * Nq * L * P`` samples are projected instead of all
 ``B * S`` positions, and no flattened copy of the maps is made.  The projection's bias is
 weighted by the in-range part of each bilinear kernel (zeros padding reads 0 outside the map,
-so a sample next to the border sees only part of the bias).
+so a sample next to the border sees only part of the bias).  Where the queries are dense
+for a map (BEVFormer's 1,024 BEV queries), sampling every head's ``C`` channels costs more
+than projecting the map once, and that level is projected first (:func:`project_first`;
+the same value, another cost).
 """
 from __future__ import annotations
 
