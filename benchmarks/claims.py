@@ -569,7 +569,8 @@ def main_table_summary(results: dict) -> dict | None:
     out["goals"] = [
         {"goal": "TSFormer ahead of the strongest baseline in every row (interval above 0)",
          "value": {r: d.get("ci95") for r, d in out["paired"].items()},
-         "met": None if not ahead or None in ahead else all(ahead)},
+         # one measured row behind or level settles it; otherwise every row must be measured
+         "met": False if False in ahead else None if not ahead or None in ahead else True},
         {"goal": "TSFormer monotone as sensors are added (mean EAA mAP over R5, C, C+R5, L, "
                  "L+R5, C+L+R5)", "value": series,
          "met": None if None in series else all(a <= b for a, b in zip(series, series[1:]))},

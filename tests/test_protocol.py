@@ -602,6 +602,31 @@ def test_claims_main_table_arms_and_file(root, tmp_path):
         "\n".join(claims.main_table_markdown(table))
 
 
+def test_claims_main_table_goal_settled_by_one_row_behind():
+    """'TSFormer ahead in every row' is not met as soon as one row's interval is at or below 0,
+    even while another row has too few seeds for an interval; with every measured row ahead
+    and one row short of seeds it is not yet measured."""
+    claims = _claims()
+
+    def results(r5_ours):
+        runs = {}
+        for seed in (0, 1, 2):
+            runs[f"TSFormer@R5/seed{seed}"] = {"EAA_mAP": r5_ours + seed + 0.1 * seed ** 2}
+            runs[f"CenterPoint@R5/seed{seed}"] = {"EAA_mAP": 10.0 + seed}
+            runs[f"C/seed{seed}"] = {"EAA_mAP": 5.0 + seed}
+        runs["BEVFormer@C/seed0"] = {"EAA_mAP": 1.0}                 # one seed: no interval
+        for r in runs.values():
+            r.update({m: r["EAA_mAP"] for m in claims.METRICS})
+        return {"protocol": {"steps": 2, "seeds": [0, 1, 2], "preset": "tiny", "root": "r"},
+                "runs": runs}
+    behind = claims.main_table_summary(results(4.0))
+    assert behind["paired"]["R5"]["ci95"][1] < 0 and behind["paired"]["C"]["ci95"] is None
+    assert behind["goals"][0]["met"] is False
+    ahead = claims.main_table_summary(results(20.0))
+    assert ahead["paired"]["R5"]["ci95"][0] > 0
+    assert ahead["goals"][0]["met"] is None
+
+
 def test_claims_a_failed_run_does_not_stop_the_others(root, tmp_path):
     claims = _claims()
     argv = ["--root", str(root), "--steps", "2", "--seeds", "0", "1", "--preset", "tiny",
