@@ -556,7 +556,7 @@ def main_table_summary(results: dict) -> dict | None:
         out["paired"][row] = {"strongest_baseline": best.split("@")[0], **(d or {})}
     series = [mean(arms[f"TSFormer@{r}"]["EAA_mAP"]) if f"TSFormer@{r}" in arms else None
               for r in MAIN_ROWS]
-    ahead = [bool((d.get("ci95") or [0])[0] > 0) if d.get("ci95") else None
+    ahead = [bool(d["ci95"][0] > 0) if d.get("ci95") else None
              for d in out["paired"].values()]
     # FUTR3D's all-sensor gain over the best L-only system (every "@L" row, TSFormer's too):
     # "little" read as no gain separated above 0 (paired by seed)

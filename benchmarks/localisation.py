@@ -21,16 +21,14 @@ left out (their count is printed).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from t2s.data.kitti import read_labels  # noqa: E402
+from t2s.io import atomic_write_json  # noqa: E402
 
 
 def nearest_offsets(pred_xz: np.ndarray, gt_xz: np.ndarray) -> np.ndarray:
@@ -107,11 +105,7 @@ def main(argv=None) -> None:
     rows = [run_offsets(r, args.root, args.k) for r in args.runs]
     print(markdown(rows, args.k))
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump({"root": str(args.root), "k": args.k, "runs": rows}, fh, indent=2)
-        os.replace(tmp, args.out)
+        atomic_write_json(args.out, {"root": str(args.root), "k": args.k, "runs": rows})
 
 
 if __name__ == "__main__":
