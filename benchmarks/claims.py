@@ -39,6 +39,15 @@ on C, L, L+R5, C+L+R5 and FUTR3D on C+L+R5 are the runs of ``C``, ``L``, ``L+R5`
 "EAA_mAOS", "seeds"}}}``, TSFormer's paired difference to each row's strongest baseline, the
 paper's numbers (``PAPER_MAIN``) and the goals. Ges3ViG is not built.
 
+With ``--rerun`` the selected (arm, seed) runs that are already recorded train once more,
+into ``OUT/rerun/<arm>/seed<S>`` and the reruns' file ``--reruns``
+(benchmarks/results/claims_reruns.json, the same layout); the first records stay as they
+are and every claim and paired difference is still computed from them. A rerun fills what a
+first run did not record: the main table takes a missing EAA mAOS from the rerun of the same
+arm and seed (``"EAA_mAOS_from"`` says which seeds: ``"run"`` or ``"rerun"``) and lists each
+rerun's EAA mAP beside the first run's, with their paired difference (``"reruns"``), since
+a rerun on another machine or code version need not reproduce the first run's numbers.
+
 Each (arm, seed) trains with ``python -m t2s train`` into ``OUT/<arm>/seed<S>`` and is
 evaluated on the val split (``python -m t2s evaluate``); its numbers are written into the
 results file at once (atomically), so a partial run is readable and a rerun skips every run
@@ -520,11 +529,15 @@ def camera_summary(results: dict) -> dict | None:
     return out
 
 
-def main_table_summary(results: dict) -> dict | None:
+def main_table_summary(results: dict, reruns: dict | None = None) -> dict | None:
     """issue 16's ``main_table.json`` from the runs (None before any arm only it has):
     ``{system: {sensors: {"EAA_mAP": [per seed], "DCA_mAP", "EAA_mAOS", "seeds"}}}``, and per
     sensor set TSFormer's paired difference to the strongest baseline of that row (the highest
-    mean EAA mAP) with its interval, the paper's numbers and the goals."""
+    mean EAA mAP) with its interval, the paper's numbers and the goals.
+
+    ``reruns`` (the ``--rerun`` results file): an EAA mAOS the first run of an arm and seed did
+    not record comes from its rerun (``"EAA_mAOS_from"`` per seed), and ``"reruns"`` holds per
+    system and row the reruns' EAA mAP beside the first runs' (:func:`rerun_summary`)."""
     arms = results.get("arms") or arms_table(results)
     if not any(a in arms for a in MAIN_ARMS):
         return None
@@ -541,9 +554,13 @@ def main_table_summary(results: dict) -> dict | None:
             continue
         system, row = name.split("@")
         a = arms[name]
+        aos, source = _aos_with_reruns(ALIASES.get(name, name), a, reruns)
         out.setdefault(system, {})[row] = {     # the issue's layout: {"TSFormer": {"C+L+R5": ...}}
-            "EAA_mAP": a["EAA_mAP"], "DCA_mAP": a["DCA_mAP"], "EAA_mAOS": a.get("EAA_mAOS"),
-            "seeds": a["seeds"]}
+            "EAA_mAP": a["EAA_mAP"], "DCA_mAP": a["DCA_mAP"], "EAA_mAOS": aos,
+            "seeds": a["seeds"], **({"EAA_mAOS_from": source} if "rerun" in source else {})}
+    again = rerun_summary(results, reruns)
+    if again:
+        out["reruns"] = again
     mean = lambda v: sum(v) / len(v)   # noqa: E731
     for row in MAIN_ROWS:
         ours = f"TSFormer@{row}"
@@ -583,13 +600,60 @@ def main_table_summary(results: dict) -> dict | None:
     return out
 
 
+def load_reruns(path) -> dict | None:
+    """The reruns' results file (``--rerun``), None where there is none."""
+    return json.loads(Path(path).read_text()) if path and Path(path).exists() else None
+
+
+def _aos_with_reruns(arm: str, entry: dict, reruns: dict | None) -> tuple[list, list]:
+    """(EAA mAOS per seed, where each comes from: "run", "rerun" or None) of one arm: the
+    first run's value, else its rerun's."""
+    runs = (reruns or {}).get("runs", {})
+    aos, source = [], []
+    for seed, v in zip(entry["seeds"], entry.get("EAA_mAOS") or [None] * len(entry["seeds"])):
+        again = (runs.get(run_key(arm, seed)) or {}).get("EAA_mAOS")
+        aos.append(v if v is not None else again)
+        source.append("run" if v is not None else "rerun" if again is not None else None)
+    return aos, source
+
+
+def rerun_summary(results: dict, reruns: dict | None) -> dict:
+    """Per main-table name with reruns: ``{"seeds", "EAA_mAP_first", "EAA_mAP_rerun",
+    "EAA_mAOS_rerun", "train_time_s_rerun", "cpu_first", "cpu_rerun", "rerun - first"}``
+    (the last: the paired difference of EAA mAP by seed, t2s.eval.compare's; one seed gives
+    no interval). A rerun of a seed with no first record is left out."""
+    runs = (reruns or {}).get("runs", {})
+    out = {}
+    for name in MAIN_NAMES:
+        arm = ALIASES.get(name, name)
+        seeds = sorted(int(k.split("seed")[-1]) for k in runs if k.split("/")[0] == arm
+                       and k in results["runs"])
+        if not seeds:
+            continue
+        first = [results["runs"][run_key(arm, s)] for s in seeds]
+        again = [runs[run_key(arm, s)] for s in seeds]
+        entry = {"seeds": seeds, "EAA_mAP_first": [r.get("EAA_mAP") for r in first],
+                 "EAA_mAP_rerun": [r.get("EAA_mAP") for r in again],
+                 "EAA_mAOS_rerun": [r.get("EAA_mAOS") for r in again],
+                 "train_time_s_rerun": [r.get("train_time_s") for r in again],
+                 "cpu_first": [r.get("cpu") for r in first],
+                 "cpu_rerun": [r.get("cpu") for r in again]}
+        table = {"rerun": {"seed": seeds, "EAA_mAP": entry["EAA_mAP_rerun"]},
+                 "first": {"seed": seeds, "EAA_mAP": entry["EAA_mAP_first"]}}
+        d = compare.paired_difference(table, "rerun", "first", "EAA_mAP")
+        entry["rerun - first"] = {k: d[k] for k in ("mean", "ci95", "n", "verdict")}
+        out[name] = entry
+    return out
+
+
 def save(path: Path, results: dict, camera_path: Path | None = None,
-         main_path: Path | None = None) -> None:
+         main_path: Path | None = None, reruns_path: Path | None = None) -> None:
     atomic_write_json(path, summarise(results))
     camera = camera_summary(results) if camera_path is not None else None
     if camera is not None:
         atomic_write_json(camera_path, camera)
-    table = main_table_summary(results) if main_path is not None else None
+    table = (main_table_summary(results, load_reruns(reruns_path)) if main_path is not None
+             else None)
     if table is not None:
         atomic_write_json(main_path, table)
 
@@ -668,12 +732,14 @@ def run_all(args, runner=train_and_evaluate) -> dict:
               flush=True)
     jobs = todo(results, args.arms, args.seeds)
     print(f"{len(jobs)} runs to do, {len(results['runs'])} already in {path}", flush=True)
-    camera_path, main_path = Path(args.camera_results), Path(args.main_table_results)
+    camera_path, main_path = (Path(p) if p else None for p in (args.camera_results,
+                                                               args.main_table_results))
+    reruns_path = Path(args.reruns) if getattr(args, "reruns", None) else None
     file_lock = path.with_name(path.name + ".lock")
     path.parent.mkdir(parents=True, exist_ok=True)
     with _lock, _file_lock(file_lock):
         merge_recorded(results, path)
-        save(path, results, camera_path, main_path)
+        save(path, results, camera_path, main_path, reruns_path)
     t0 = time.time()
 
     def one(arm, seed):
@@ -682,7 +748,7 @@ def run_all(args, runner=train_and_evaluate) -> dict:
             merge_recorded(results, path)
             results["runs"][run_key(arm, seed)] = rec
             merge_recorded(results, path)          # wall_s with this run
-            save(path, results, camera_path, main_path)
+            save(path, results, camera_path, main_path, reruns_path)
         print(f"done {run_key(arm, seed)}: EAA mAP {rec['EAA_mAP']:.2f}, "
               f"{rec.get('train_time_s') or 0:.0f} s of training "
               f"({time.time() - t0:.0f} s since this command started)", flush=True)
@@ -727,6 +793,30 @@ def run_all(args, runner=train_and_evaluate) -> dict:
     return summarise(results)
 
 
+def rerun_all(args, runner=train_and_evaluate) -> int:
+    """``--rerun``: the selected runs once more, into ``OUT/rerun`` and ``--reruns`` (as
+    :func:`run_all` does, skipping reruns already there); then the main table is re-saved from
+    the first results file with the reruns. A selected run with no first record is refused."""
+    first = Path(args.results)
+    if not first.exists():
+        raise SystemExit(f"error: --rerun: {first} does not exist; run the arms without "
+                         f"--rerun first")
+    missing = todo(json.loads(first.read_text()), args.arms, args.seeds)
+    if missing:
+        raise SystemExit(f"error: --rerun: {first} has no record of "
+                         + ", ".join(run_key(a, s) for a, s in missing)
+                         + "; run them without --rerun first")
+    again = argparse.Namespace(**{**vars(args), "results": args.reruns,
+                                  "out": str(Path(args.out) / "rerun"), "reruns": None,
+                                  "camera_results": None, "main_table_results": None})
+    run_all(again, runner)
+    with _lock, _file_lock(first.with_name(first.name + ".lock")):
+        save(first, json.loads(first.read_text()), Path(args.camera_results),
+             Path(args.main_table_results), Path(args.reruns))
+    print(f"wrote {args.reruns} and {args.main_table_results}")
+    return 0
+
+
 # -- tables -------------------------------------------------------------------------------------
 def _cell(values) -> str:
     """``mean ± sd [lo, hi] (n)`` of one arm's values (``-`` when none)."""
@@ -763,11 +853,13 @@ def main_table_markdown(table: dict) -> list[str]:
             paper = table["paper"].get(name)
             p = (f"{paper['EAA_mAP']:.2f} / {paper['EAA_mAOS']:.2f} / {paper['DCA_mAP']:.2f}"
                  if paper else "-")
-            cells = ([_cell(ours["EAA_mAP"]), _cell(ours["DCA_mAP"]), _cell(ours["EAA_mAOS"])]
+            cells = ([_cell(ours["EAA_mAP"]), _cell(ours["DCA_mAP"]),
+                      _cell(ours["EAA_mAOS"]) + _rerun_mark(ours)]
                      if ours else ["not built" if name in NOT_BUILT else "not run", "", ""])
             lines.append(f"| {row} | {system} | " + " | ".join(cells) + f" | {p} |")
     blind = blind_sentence(table.get("protocol") or {}).strip()
     lines += ["", blind] if blind else []
+    lines += rerun_markdown(table.get("reruns") or {})
     lines += ["", "TSFormer against the strongest baseline of its row (EAA mAP, paired by seed):",
               "", "| sensors | strongest baseline | TSFormer - it |", "|---|---|---|"]
     for row, d in table["paired"].items():
@@ -775,6 +867,34 @@ def main_table_markdown(table: dict) -> list[str]:
     lines += [""] + [f"- {g['goal']}: "
                      + {True: "met", False: "not met", None: "not yet measured"}[g["met"]]
                      + f" (value {json.dumps(g['value'])})" for g in table["goals"]]
+    return lines
+
+
+def _rerun_mark(entry: dict) -> str:
+    """`` (seeds 1, 2 from reruns)`` after an EAA mAOS cell some of whose seeds come from
+    reruns; ``""`` otherwise."""
+    seeds = [s for s, f in zip(entry["seeds"], entry.get("EAA_mAOS_from") or []) if f == "rerun"]
+    return (f" (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))} from "
+            f"rerun{'s' if len(seeds) > 1 else ''})" if seeds else "")
+
+
+def rerun_markdown(reruns: dict) -> list:
+    """The reruns (``--rerun``) under the main table: per name and seed the first run's EAA
+    mAP, the rerun's, its EAA mAOS and the CPUs, and rerun minus first paired by seed."""
+    if not reruns:
+        return []
+    lines = ["", "Reruns (the same config and seed trained again; the table above keeps the "
+             "first runs' EAA and DCA mAP and takes only a missing EAA mAOS from a rerun):", "",
+             "| system@sensors | seeds | EAA mAP, first | EAA mAP, rerun | EAA mAOS, rerun | "
+             "rerun - first | CPU, first / rerun |", "|---|---|---|---|---|---|---|"]
+    for name, r in reruns.items():
+        fmt = lambda v: ", ".join("-" if x is None else f"{x:.1f}" for x in v)  # noqa: E731
+        cpus = sorted({_short_cpu(c or "CPU not recorded") for c in r["cpu_first"]}), \
+            sorted({_short_cpu(c or "CPU not recorded") for c in r["cpu_rerun"]})
+        lines.append(f"| {name} | {', '.join(map(str, r['seeds']))} | {fmt(r['EAA_mAP_first'])} "
+                     f"| {fmt(r['EAA_mAP_rerun'])} | {fmt(r['EAA_mAOS_rerun'])} | "
+                     f"{_pair_cell(r['rerun - first'])} | {', '.join(cpus[0])} / "
+                     f"{', '.join(cpus[1])} |")
     return lines
 
 
@@ -896,8 +1016,16 @@ def parse_args(argv=None):
                    "default: camera.json beside --results)")
     p.add_argument("--override", action="append", default=[], metavar="key=value",
                    help="one more override for every arm (repeatable)")
+    p.add_argument("--rerun", action="store_true",
+                   help="train the --arms' recorded seeds again, into OUT/rerun and --reruns; "
+                   "the first records stay (the main table takes a missing EAA mAOS from them)")
+    p.add_argument("--reruns", default=None,
+                   help="the reruns' results file (default: claims_reruns.json beside --results)")
     args = p.parse_args(argv)
     results_dir = Path(args.results).parent
+    args.reruns = args.reruns or str(results_dir / "claims_reruns.json")
+    if args.rerun and args.arms is None:
+        p.error("--rerun needs --arms: the arms whose recorded runs train again")
     args.camera_results = args.camera_results or str(results_dir / "camera.json")
     args.main_table_results = args.main_table_results or str(results_dir / "main_table.json")
     extra = [*(CAMERA_ARMS if args.camera else []), *(MAIN_NAMES if args.main_table else [])]
@@ -916,14 +1044,18 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["--report"]:
-        # --report [RESULTS [CAMERA]]: print the tables of a results file and exit
+        # --report [RESULTS [CAMERA]]: print the tables of a results file (with the reruns
+        # of claims_reruns.json beside it) and exit
         path = Path(argv[1] if len(argv) > 1 else REPO / "benchmarks" / "results" / "claims.json")
         cam = Path(argv[2] if len(argv) > 2 else path.with_name("camera.json"))
         results = json.loads(path.read_text())
+        reruns = load_reruns(path.with_name("claims_reruns.json"))
         print(markdown(results, camera_summary(results) if cam.exists() else None,
-                       main_table_summary(results)), end="")
+                       main_table_summary(results, reruns)), end="")
         return 0
     args = parse_args(argv)
+    if args.rerun:
+        return rerun_all(args)
     results = run_all(args)
     for pair, d in results["paired"].items():
         ci = d.get("ci95")

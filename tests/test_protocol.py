@@ -627,6 +627,72 @@ def test_claims_main_table_goal_settled_by_one_row_behind():
     assert ahead["goals"][0]["met"] is None
 
 
+def test_claims_rerun_fills_a_missing_maos_and_keeps_the_first_records(root, tmp_path):
+    """--rerun trains recorded runs again into OUT/rerun and the reruns' file; the first
+    records and every claim stay as they were; the main table takes only a missing EAA mAOS
+    from the reruns, says which seeds, and lists rerun against first EAA mAP by seed."""
+    claims = _claims()
+    paths = ["--out", str(tmp_path / "runs"), "--results", str(tmp_path / "claims.json"),
+             "--main-table-results", str(tmp_path / "main.json"),
+             "--camera-results", str(tmp_path / "camera.json")]
+    base = ["--root", str(root), "--steps", "2", "--seeds", "0", "1", "--preset", "tiny", *paths]
+
+    def first(arm, seed, a):
+        rec = {m: 10.0 + seed for m in claims.METRICS} | {"steps": 2, "train_time_s": 1.0}
+        if arm == "L":                                 # recorded before mAOS was
+            rec["EAA_mAOS"] = None
+        if arm == "L+R5" and seed == 1:
+            rec["EAA_mAOS"] = None
+        return rec
+    claims.run_all(claims.parse_args([*base, "--arms", "L", "L+R5", "TPCNet@L"]), runner=first)
+    before = json.loads((tmp_path / "claims.json").read_text())
+    assert json.loads((tmp_path / "main.json").read_text())["TSFormer"]["L"]["EAA_mAOS"] == \
+        [None, None]
+    outs = []
+
+    def again(arm, seed, a):
+        outs.append((arm, seed, a.out))
+        return {m: 12.0 + 3 * seed for m in claims.METRICS} | {
+            "EAA_mAOS": 7.0 + seed, "steps": 2, "train_time_s": 2.0, "cpu": "CPU Y"}
+    args = claims.parse_args([*base, "--rerun", "--arms", "TSFormer@L", "TSFormer@L+R5"])
+    assert claims.rerun_all(args, runner=again) == 0
+    assert sorted(outs) == [(a, s, str(tmp_path / "runs" / "rerun")) for a in ("L", "L+R5")
+                            for s in (0, 1)]
+    after = json.loads((tmp_path / "claims.json").read_text())
+    assert after["runs"] == before["runs"] and after["paired"] == before["paired"]
+    reruns = json.loads((tmp_path / "claims_reruns.json").read_text())
+    assert sorted(reruns["runs"]) == ["L+R5/seed0", "L+R5/seed1", "L/seed0", "L/seed1"]
+    table = json.loads((tmp_path / "main.json").read_text())
+    assert table["TSFormer"]["L"]["EAA_mAP"] == [10.0, 11.0]            # the first runs'
+    assert table["TSFormer"]["L"]["EAA_mAOS"] == [7.0, 8.0]
+    assert table["TSFormer"]["L"]["EAA_mAOS_from"] == ["rerun", "rerun"]
+    assert table["TSFormer"]["L+R5"]["EAA_mAOS"] == [10.0, 8.0]         # seed 0 its own
+    assert table["TSFormer"]["L+R5"]["EAA_mAOS_from"] == ["run", "rerun"]
+    assert "EAA_mAOS_from" not in table["TPCNet"]["L"]
+    r = table["reruns"]["TSFormer@L"]
+    assert r["EAA_mAP_first"] == [10.0, 11.0] and r["EAA_mAP_rerun"] == [12.0, 15.0]
+    assert r["rerun - first"]["mean"] == pytest.approx(3.0) and r["rerun - first"]["n"] == 2
+    assert set(table["reruns"]) == {"TSFormer@L", "TSFormer@L+R5"}
+    text = "\n".join(claims.main_table_markdown(table))
+    assert "| L | TSFormer | 10.5 ± 0.7" in text and "(seeds 0, 1 from reruns)" in text
+    assert "(seed 1 from rerun)" in text
+    assert "| TSFormer@L | 0, 1 | 10.0, 11.0 | 12.0, 15.0 | 7.0, 8.0 | +3.0 [" in text
+    assert "| CPU not recorded / CPU Y |" in text
+    # a second --rerun finds nothing to do; a normal run keeps the reruns in the main table
+    outs.clear()
+    claims.rerun_all(args, runner=again)
+    assert outs == []
+    claims.run_all(claims.parse_args([*base, "--arms", "L"]), runner=first)
+    assert json.loads((tmp_path / "main.json").read_text())["TSFormer"]["L"]["EAA_mAOS"] == \
+        [7.0, 8.0]
+    # only recorded runs rerun, and --rerun names its arms
+    with pytest.raises(SystemExit, match=r"has no record of TSP3D@L/seed0, TSP3D@L/seed1"):
+        claims.rerun_all(claims.parse_args([*base, "--rerun", "--arms", "TSP3D@L"]),
+                         runner=again)
+    with pytest.raises(SystemExit):
+        claims.parse_args([*base, "--rerun"])
+
+
 def test_claims_a_failed_run_does_not_stop_the_others(root, tmp_path):
     claims = _claims()
     argv = ["--root", str(root), "--steps", "2", "--seeds", "0", "1", "--preset", "tiny",
