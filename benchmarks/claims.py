@@ -884,7 +884,8 @@ def rerun_markdown(reruns: dict) -> list:
     if not reruns:
         return []
     lines = ["", "Reruns (the same config and seed trained again; the table above keeps the "
-             "first runs' EAA and DCA mAP and takes only a missing EAA mAOS from a rerun):", "",
+             "first runs' EAA and DCA mAP and takes only a missing EAA mAOS from a rerun, so "
+             "such an mAOS goes with the rerun's EAA mAP here, not with the first run's):", "",
              "| system@sensors | seeds | EAA mAP, first | EAA mAP, rerun | EAA mAOS, rerun | "
              "rerun - first | CPU, first / rerun |", "|---|---|---|---|---|---|---|"]
     for name, r in reruns.items():
