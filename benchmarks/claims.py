@@ -358,13 +358,17 @@ def run_key(arm: str, seed: int) -> str:
     return f"{arm}/seed{seed}"
 
 
+# what a results file's runs share: a file of other values is refused, reruns of others ignored
+PROTOCOL_KEYS = ("steps", "preset", "query_init", "shared", "root")
+
+
 def load_results(path: Path, protocol: dict) -> dict:
     """The results so far (a new file: nothing); one of another protocol is refused."""
     if not path.exists():
         return {"protocol": protocol, "arms": {}, "paired": {}, "runs": {}}
     results = json.loads(path.read_text())
     old = results.get("protocol", {})
-    for key in ("steps", "preset", "query_init", "shared", "root"):
+    for key in PROTOCOL_KEYS:
         if old.get(key) != protocol.get(key):
             raise SystemExit(f"error: {path}: holds runs with {key} {old.get(key)!r}, not "
                              f"{protocol.get(key)!r}; pass another --results")
@@ -600,9 +604,24 @@ def main_table_summary(results: dict, reruns: dict | None = None) -> dict | None
     return out
 
 
-def load_reruns(path) -> dict | None:
-    """The reruns' results file (``--rerun``), None where there is none."""
-    return json.loads(Path(path).read_text()) if path and Path(path).exists() else None
+def reruns_path_of(results: Path) -> Path:
+    """The reruns' file of a results file: ``claims.json`` -> ``claims_reruns.json``."""
+    return Path(results).with_name(Path(results).stem + "_reruns.json")
+
+
+def load_reruns(path, protocol: dict | None = None) -> dict | None:
+    """The reruns' results file (``--rerun``); None where there is none or (with
+    ``protocol``) where its runs ran under another protocol (``PROTOCOL_KEYS``): a rerun
+    stands beside a first run only of the same steps, preset, root and overrides."""
+    if not path or not Path(path).exists():
+        return None
+    reruns = json.loads(Path(path).read_text())
+    theirs = reruns.get("protocol", {})
+    if protocol is not None and any(theirs.get(k) != protocol.get(k) for k in PROTOCOL_KEYS):
+        print(f"warning: {path}: reruns of another protocol, left out of the main table",
+              file=sys.stderr)
+        return None
+    return reruns
 
 
 def _aos_with_reruns(arm: str, entry: dict, reruns: dict | None) -> tuple[list, list]:
@@ -652,8 +671,8 @@ def save(path: Path, results: dict, camera_path: Path | None = None,
     camera = camera_summary(results) if camera_path is not None else None
     if camera is not None:
         atomic_write_json(camera_path, camera)
-    table = (main_table_summary(results, load_reruns(reruns_path)) if main_path is not None
-             else None)
+    table = (main_table_summary(results, load_reruns(reruns_path, results["protocol"]))
+             if main_path is not None else None)
     if table is not None:
         atomic_write_json(main_path, table)
 
@@ -1021,10 +1040,11 @@ def parse_args(argv=None):
                    help="train the --arms' recorded seeds again, into OUT/rerun and --reruns; "
                    "the first records stay (the main table takes a missing EAA mAOS from them)")
     p.add_argument("--reruns", default=None,
-                   help="the reruns' results file (default: claims_reruns.json beside --results)")
+                   help="the reruns' results file (default: --results' name with _reruns, "
+                   "claims.json -> claims_reruns.json)")
     args = p.parse_args(argv)
     results_dir = Path(args.results).parent
-    args.reruns = args.reruns or str(results_dir / "claims_reruns.json")
+    args.reruns = args.reruns or str(reruns_path_of(Path(args.results)))
     if args.rerun and args.arms is None:
         p.error("--rerun needs --arms: the arms whose recorded runs train again")
     args.camera_results = args.camera_results or str(results_dir / "camera.json")
@@ -1046,11 +1066,11 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["--report"]:
         # --report [RESULTS [CAMERA]]: print the tables of a results file (with the reruns
-        # of claims_reruns.json beside it) and exit
+        # of its reruns' file beside it, claims_reruns.json for claims.json) and exit
         path = Path(argv[1] if len(argv) > 1 else REPO / "benchmarks" / "results" / "claims.json")
         cam = Path(argv[2] if len(argv) > 2 else path.with_name("camera.json"))
         results = json.loads(path.read_text())
-        reruns = load_reruns(path.with_name("claims_reruns.json"))
+        reruns = load_reruns(reruns_path_of(path), results.get("protocol"))
         print(markdown(results, camera_summary(results) if cam.exists() else None,
                        main_table_summary(results, reruns)), end="")
         return 0

@@ -685,6 +685,14 @@ def test_claims_rerun_fills_a_missing_maos_and_keeps_the_first_records(root, tmp
     claims.run_all(claims.parse_args([*base, "--arms", "L"]), runner=first)
     assert json.loads((tmp_path / "main.json").read_text())["TSFormer"]["L"]["EAA_mAOS"] == \
         [7.0, 8.0]
+    # reruns of another protocol (another step budget) stay out of the main table
+    other = json.loads((tmp_path / "claims_reruns.json").read_text())
+    other["protocol"]["steps"] = 3
+    (tmp_path / "claims_reruns.json").write_text(json.dumps(other))
+    claims.run_all(claims.parse_args([*base, "--arms", "L"]), runner=first)
+    table = json.loads((tmp_path / "main.json").read_text())
+    assert table["TSFormer"]["L"]["EAA_mAOS"] == [None, None] and "reruns" not in table
+    assert claims.reruns_path_of(Path("r/budget.json")) == Path("r/budget_reruns.json")
     # only recorded runs rerun, and --rerun names its arms
     with pytest.raises(SystemExit, match=r"has no record of TSP3D@L/seed0, TSP3D@L/seed1"):
         claims.rerun_all(claims.parse_args([*base, "--rerun", "--arms", "TSP3D@L"]),
