@@ -753,7 +753,7 @@ def run_all(args, runner=train_and_evaluate) -> dict:
     print(f"{len(jobs)} runs to do, {len(results['runs'])} already in {path}", flush=True)
     camera_path, main_path = (Path(p) if p else None for p in (args.camera_results,
                                                                args.main_table_results))
-    reruns_path = Path(args.reruns) if getattr(args, "reruns", None) else None
+    reruns_path = Path(args.reruns) if args.reruns else None
     file_lock = path.with_name(path.name + ".lock")
     path.parent.mkdir(parents=True, exist_ok=True)
     with _lock, _file_lock(file_lock):
@@ -907,8 +907,8 @@ def rerun_markdown(reruns: dict) -> list:
              "such an mAOS goes with the rerun's EAA mAP here, not with the first run's):", "",
              "| system@sensors | seeds | EAA mAP, first | EAA mAP, rerun | EAA mAOS, rerun | "
              "rerun - first | CPU, first / rerun |", "|---|---|---|---|---|---|---|"]
+    fmt = lambda v: ", ".join("-" if x is None else f"{x:.1f}" for x in v)  # noqa: E731
     for name, r in reruns.items():
-        fmt = lambda v: ", ".join("-" if x is None else f"{x:.1f}" for x in v)  # noqa: E731
         cpus = sorted({_short_cpu(c or "CPU not recorded") for c in r["cpu_first"]}), \
             sorted({_short_cpu(c or "CPU not recorded") for c in r["cpu_rerun"]})
         lines.append(f"| {name} | {', '.join(map(str, r['seeds']))} | {fmt(r['EAA_mAP_first'])} "
