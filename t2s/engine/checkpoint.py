@@ -32,13 +32,18 @@ from ..io import atomic_write, flatten_dict, state_dict_mismatch
 
 FORMAT = "t2s-checkpoint"
 VERSION = 1
-# keys that may differ between a checkpoint's config and the config resuming it
+# keys that may differ between a checkpoint's config and the config resuming it: the budget
+# and the bookkeeping of the run, where its data lies and how it is loaded, what evaluation
+# runs.  Anything else (model.*, the data's meaning, the optimiser, the seed ...) would make
+# the resumed run another run, and is refused (check_resume_config); an allowed change is
+# recorded in the run folder (t2s.engine.train: config.yaml, config_changes.jsonl).
 RESUME_MAY_DIFFER = {
     "train.max_steps", "train.time_budget_s", "train.log_every", "train.eval_every",
     "train.eval_every_s",
     "train.ckpt_every", "train.eval_max_frames", "train.eval_at_end", "train.num_threads",
     "train.device",
-    "data.root", "data.num_workers", "eval.batch_size", "eval.drops", "eval.split",
+    "data.root", "data.num_workers", "data.cache_dir", "eval.batch_size", "eval.drops",
+    "eval.split",
 }
 
 
@@ -186,19 +191,46 @@ def config_differences(saved: dict, current: dict, ignore=RESUME_MAY_DIFFER) -> 
     return diffs
 
 
-def check_resume_config(state: dict, current: dict) -> None:
-    """Refuse to resume with a config that differs from the checkpoint's (keys added to the
-    config since the checkpoint was written count with their defaults, which are what that
-    run used: e.g. the ``train.loss`` section, once a mapping that held only the set keys)."""
+def _saved_config(state: dict) -> dict:
+    """The checkpoint's config with the keys added to the config since it was written at their
+    defaults, which are what that run used (e.g. the ``train.loss`` section, once a mapping
+    that held only the set keys)."""
     saved = state["config"]
     try:
-        saved = config_from_dict(saved, source=f"{state.get('path', '<checkpoint>')} (config)"
-                                 ).to_dict()
+        return config_from_dict(saved, source=f"{state.get('path', '<checkpoint>')} (config)"
+                                ).to_dict()
     except ValueError:   # a config this code no longer reads: compare it as written
-        pass
+        return saved
+
+
+def check_resume_config(state: dict, current: dict) -> list:
+    """Refuse to resume with a config that differs from the checkpoint's in a key outside
+    :data:`RESUME_MAY_DIFFER` (the model, the data's meaning, the optimisation: the resumed
+    run would be another run); return the allowed changes, ``[(key, old, new), ...]`` sorted
+    by key (:func:`resume_changes`)."""
+    saved = _saved_config(state)
     diffs = config_differences(saved, current)
     if diffs:
+        run_config = Path(state["path"]).parent / "config.yaml" if state.get("path") else \
+            "RUN_DIR/config.yaml"
         raise CheckpointError(
             f"{state.get('path', '<checkpoint>')}: checkpoint was written with another config; "
             f"resuming would not continue the same run. Differences: " + "; ".join(diffs[:8])
-            + (f" (+{len(diffs) - 8} more)" if len(diffs) > 8 else ""))
+            + (f" (+{len(diffs) - 8} more)" if len(diffs) > 8 else "")
+            + f". Resume with the run's own config (--config {run_config}; on resume only the "
+              "budget, bookkeeping, data location and evaluation options may change: "
+            + ", ".join(sorted(RESUME_MAY_DIFFER)) + "), or train a new run into another --out")
+    return resume_changes(state, current)
+
+
+def resume_changes(state: dict, current: dict) -> list:
+    """The keys of :data:`RESUME_MAY_DIFFER` whose values differ between the checkpoint's
+    config and ``current``: ``[(key, old, new), ...]`` sorted by key (values as in the
+    configs' dicts; lists for tuples)."""
+    a, b = flatten_dict(_saved_config(state)), flatten_dict(current)
+
+    def norm(v):
+        return [norm(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+    return [(k, norm(a.get(k)), norm(b.get(k))) for k in sorted(RESUME_MAY_DIFFER)
+            if k in b and norm(a.get(k)) != norm(b.get(k))]

@@ -42,9 +42,23 @@ Ctrl-C and SIGTERM
     train command turns it into one line with the command that resumes the run. A second
     Ctrl-C before the save stops at once without saving; during the save it is ignored.
 
+Resuming with changed options
+    Only the keys of :data:`t2s.engine.checkpoint.RESUME_MAY_DIFFER` may differ from the
+    checkpoint's config: the budget (``train.max_steps``, ``train.time_budget_s``), the
+    bookkeeping (``log_every``, ``eval_every``, ``ckpt_every`` ...), the device and threads,
+    where the data lies and how it is loaded (``data.root``, ``data.num_workers``,
+    ``data.cache_dir``) and the evaluation options.  Any other change (``model.*``, the
+    data's meaning, the optimiser, the seed ...) would make the resumed run another run and is
+    refused with an error naming the differences.  An allowed change is applied from the
+    resumed step on (a longer ``max_steps`` also stretches the schedule's decay from there) and
+    the run folder keeps describing its run (:func:`record_resume`): ``config.yaml`` becomes
+    the config the run continues with, ``config_changes.jsonl`` gets one line per changed key,
+    ``{"step": s, "key": ..., "old": ..., "new": ...}`` (the new value holds from step ``s``
+    on), the ``resume`` record of the log lists them, and one line on stderr says so.
+
 Log (``RUN_DIR/log.jsonl``), one JSON object a line, ``"event"`` one of ``start``,
 ``train`` (step, epoch, lr, losses, step/data seconds, train_time_s), ``eval`` (metrics),
-``checkpoint``, ``resume``, ``end``.
+``checkpoint``, ``resume`` (with ``config_changes`` when options changed), ``end``.
 """
 from __future__ import annotations
 
@@ -390,6 +404,38 @@ def _loss_items(losses: dict) -> dict:
             if torch.is_tensor(v) and v.numel() == 1}
 
 
+CONFIG_CHANGES = "config_changes.jsonl"
+
+
+def record_resume(out_dir, cfg: Config, step: int, changes, announce: bool = True) -> list:
+    """Make the run folder describe the run resumed at ``step`` with ``cfg``.
+
+    ``changes``: ``[(key, old, new), ...]`` (:func:`t2s.engine.checkpoint.check_resume_config`).
+    ``config.yaml`` is rewritten with ``cfg``; ``config_changes.jsonl`` keeps its records of
+    earlier steps and gets one line per change, ``{"step", "key", "old", "new"}`` (records of
+    ``step`` or later came from a resume of the same checkpoint that did not save again: this
+    one replaces them, as the log drops the records past the checkpoint).  With ``announce``
+    and a change, one line on stderr.  Returns the records written."""
+    out_dir = Path(out_dir)
+    path = out_dir / CONFIG_CHANGES
+    kept = []
+    if path.exists():
+        kept = [ln for ln in path.read_text().splitlines()
+                if ln.strip() and _record_step(ln) < step]
+    records = [{"step": int(step), "key": k, "old": old, "new": new} for k, old, new in changes]
+    lines = kept + [json.dumps(r) for r in records]
+    if lines:
+        atomic_write_text(path, "".join(ln + "\n" for ln in lines))
+    elif path.exists():
+        path.unlink()
+    cfg.save(out_dir / "config.yaml")
+    if records and announce:
+        print(f"resumed at step {step} with changed options: "
+              + ", ".join(f"{r['key']} {r['old']!r} -> {r['new']!r}" for r in records)
+              + f" (config.yaml updated; recorded in {path})", file=sys.stderr, flush=True)
+    return records
+
+
 def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
           evaluate_fn=None, keep_model: bool = False) -> dict:
     """Train ``cfg`` into ``out_dir``; returns a summary dict (rank 0's view; this process's
@@ -423,6 +469,7 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.ckpt_path = self.out_dir / "checkpoint"
         self.evaluate_fn = evaluate_fn or evaluate_model
+        self.config_changes = []   # [(key, old, new)] of a resume with changed options
         self.dist = self._set_up_process()
         state = self._checkpoint_to_resume(resume)
         self._build()
@@ -454,7 +501,7 @@ class Trainer:
     def _checkpoint_to_resume(self, resume: bool):
         if resume:
             state = load_checkpoint(self.ckpt_path)
-            check_resume_config(state, self.cfg.to_dict())
+            self.config_changes = check_resume_config(state, self.cfg.to_dict())
             return state
         if self.dist.main and self.ckpt_path.exists():
             raise FileExistsError(f"{self.ckpt_path}: run folder already holds a checkpoint; "
@@ -512,8 +559,14 @@ class Trainer:
         else:
             set_rng_state(state["rng"]["ranks"][0] if ranks else state["rng"])
         self.log.truncate_after(self.step)
+        records = []
+        if self.dist.main:   # the run folder describes the run it continues (record_resume)
+            records = record_resume(self.out_dir, self.cfg, self.step,
+                                    self.config_changes)
+        extra = {"config_changes": [{k: r[k] for k in ("key", "old", "new")} for r in records]
+                 } if records else {}
         self.log.write(event="resume", step=self.step, epoch=self.epoch,
-                       batch_in_epoch=self.skip)
+                       batch_in_epoch=self.skip, **extra)
 
     def _start(self) -> None:
         if self.dist.main:
