@@ -1,4 +1,9 @@
-"""Small I/O helpers shared by every module: atomic writes."""
+"""Small I/O helpers shared by every module: atomic writes, folders under the umask.
+
+Files and folders written here get the modes a plain ``open`` / ``mkdir`` would give them
+under the process's umask (``0o666 & ~umask`` and ``0o777 & ~umask``: 0644 and 0755 under the
+usual 022), not the private 0600 / 0700 of :mod:`tempfile`, so collaborators can read runs,
+checkpoints and reports."""
 from __future__ import annotations
 
 import json
@@ -7,9 +12,43 @@ import tempfile
 from pathlib import Path
 
 
+def current_umask() -> int:
+    """The process's umask, read without changing it where the system says it
+    (``/proc/self/status``), else by setting and restoring it."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """The mode of a new file under the umask (0o644 under 022)."""
+    return 0o666 & ~current_umask()
+
+
+def folder_mode() -> int:
+    """The mode of a new folder under the umask (0o755 under 022)."""
+    return 0o777 & ~current_umask()
+
+
+def make_temp_dir(dir, prefix: str = "tmp") -> Path:
+    """:func:`tempfile.mkdtemp` in ``dir`` with the mode of a folder made by ``mkdir`` under
+    the umask (tempfile's is 0700), for temporary folders that become outputs by a rename."""
+    path = Path(tempfile.mkdtemp(dir=dir, prefix=prefix))
+    os.chmod(path, folder_mode())
+    return path
+
+
 def atomic_write(path, write) -> Path:
     """Call ``write(f)`` on a binary temporary file in ``path``'s folder, fsync, then rename
-    it onto ``path``: a crash leaves the old file or the new one, never half of one."""
+    it onto ``path``: a crash leaves the old file or the new one, never half of one.  The file
+    gets the mode of a new file under the umask (:func:`file_mode`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -18,6 +57,7 @@ def atomic_write(path, write) -> Path:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
