@@ -11,7 +11,9 @@ data:
   image_scale: 0.5
   repeat: 1
   num_workers: 0
-  cache_dir: .t2s-cache     # prepared samples, one file a frame, inside the root (data loading 3x faster)
+  cache_dir: samples        # prepared samples, one file a frame (data loading 3x faster), in the
+                            # user's cache folder ($T2S_CACHE, else $XDG_CACHE_HOME/t2s, else
+                            # ~/.cache/t2s: here ~/.cache/t2s/samples), never in data.root; "" = off
   max_lidar_points: 20000   # random subsample of the in-range LiDAR points (train and eval)
 model:
   dim: 64

@@ -59,8 +59,10 @@ class DataConfig:
     max_lidar_points: int = 0           # 0 = keep all; else random subsample in training (CPU)
     num_workers: int = 0
     cache_dir: str = ""                 # "" = off; else prepared samples are kept here, one file
-    #   a frame (relative: inside data.root; t2s.data.dataset.SampleCache, invalidated when the
-    #   frame's files or the data code change)
+    #   a frame (absolute, or relative to the user's cache folder: $T2S_CACHE, else
+    #   $XDG_CACHE_HOME/t2s, else ~/.cache/t2s; never inside data.root;
+    #   t2s.data.dataset.cache_folder / SampleCache, invalidated when the frame's files or the
+    #   data code change)
 
 
 @dataclass

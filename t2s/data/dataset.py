@@ -417,14 +417,17 @@ def _code_hash() -> str:
 class SampleCache:
     """:func:`prepare_sample` results on disk, one ``.npz`` per frame (uncompressed).
 
-    ``cache_dir/<key>/<frame id>.npz``; ``key`` hashes the root (its resolved path), the
-    preparation options (sensors, radar variant, point range, image scale, range filter) and
-    the sources of the data pipeline (any edit to them starts a new key). Every file also
-    records the size and modification time of the frame's own files in the root (every file
-    named ``<frame id>.*``) and of the root's top-level files: a frame whose files changed is
-    prepared again. The random part of a sample (subsample, flip) is drawn after loading, so a
-    cached sample equals an uncached one (tests/test_speed_equivalence.py). Old keys are not
-    removed (delete the folder to reclaim the space).
+    ``cache_dir/<key>/<frame id>.npz`` (``data.cache_dir``, resolved by :func:`cache_folder`:
+    by default in the user's cache folder; nothing is written into the data root). ``key``
+    hashes the root (its resolved path), the preparation options (sensors, radar variant,
+    point range, image scale, range filter) and the sources of the data pipeline (any edit to
+    them starts a new key). Every file also records the size and modification time of the
+    frame's own files in the root (every file named ``<frame id>.*``) and of the root's
+    top-level files: a frame whose files changed is prepared again. The random part of a
+    sample (subsample, flip) is drawn after loading, so a cached sample equals an uncached one
+    (tests/test_speed_equivalence.py). Old keys are not removed (delete the folder to reclaim
+    the space). A folder that cannot be written (read-only, full, a file in the way) leaves
+    the samples uncached, never failing the run.
     """
 
     def __init__(self, cache_dir, vod_root, modalities, point_range, image_scale, range_filter):
@@ -495,7 +498,10 @@ class SampleCache:
                 np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
             os.replace(tmp, path)
         except (OSError, TypeError, ValueError):   # read-only or full disk, odd meaning: uncached
-            tmp.unlink(missing_ok=True)
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:                        # no folder to hold it (a file in the way)
+                pass
         return p
 
 
@@ -566,13 +572,29 @@ def collate(samples: list) -> dict:
     }
 
 
+def user_cache_root() -> Path:
+    """The user's cache folder of the workbench: ``$T2S_CACHE``, else ``$XDG_CACHE_HOME/t2s``,
+    else ``~/.cache/t2s``."""
+    if os.environ.get("T2S_CACHE"):
+        return Path(os.environ["T2S_CACHE"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME")
+    return (Path(base).expanduser() if base else Path.home() / ".cache") / "t2s"
+
+
 def cache_folder(data_cfg) -> Path | None:
-    """``data.cache_dir`` as a folder (a relative one lies inside ``data.root``); None: off."""
+    """``data.cache_dir`` as a folder; None: off (``""``).
+
+    An absolute path (or ``~/...``) is used as it is; a relative one lies in the user's cache
+    folder (:func:`user_cache_root`: ``$T2S_CACHE``, else ``$XDG_CACHE_HOME/t2s``, else
+    ``~/.cache/t2s``), never inside ``data.root``: a data root is the user's, and may be
+    read-only or shared.  Entries are keyed by the root's resolved path (and the options and
+    code, :class:`SampleCache`), so one cache folder serves every root.
+    """
     folder = getattr(data_cfg, "cache_dir", "")
     if not folder:
         return None
     folder = Path(folder).expanduser()
-    return folder if folder.is_absolute() else Path(data_cfg.root) / folder
+    return folder if folder.is_absolute() else user_cache_root() / folder
 
 
 def droppable_modalities(model_cfg) -> tuple:
