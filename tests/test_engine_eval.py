@@ -3,6 +3,7 @@ keys in JSON and Markdown, modality dropout; the paper preset trains one step on
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -93,6 +94,15 @@ def test_evaluate_writes_kitti_files_and_the_report(run_dir, root):
                   "Modality dropout by needed sensor"):
         assert words in md
     assert rep["dropout"]["none"]["EAA_mAP"] == saved["EAA"]["mAP_3d_R11"]
+
+
+def test_every_evaluation_pass_shows_a_bar(run_dir, capsys):
+    """The full-sensor pass and each modality-dropout pass get a bar of their own."""
+    evaluate_checkpoint(run_dir, split="val", drop_each=True, out_dir=run_dir / "eval_bars",
+                        max_frames=2, progress=True)
+    err = capsys.readouterr().err
+    descs = {m.group(1) for m in re.finditer(r"(eval val(?: -\w+)?):", err)}
+    assert descs == {"eval val", "eval val -camera", "eval val -lidar", "eval val -radar"}
 
 
 def test_evaluate_command_with_a_dropped_sensor(run_dir):

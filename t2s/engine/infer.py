@@ -57,7 +57,8 @@ REPORT_KEYS = ("checkpoint", "step", "split", "frames", "sensors", "drop", "EAA"
 @torch.no_grad()
 def predict(model, dataset, cfg: Config, drop=(), max_frames: int = 0, device="cpu",
             progress: bool = False) -> list:
-    """Run the model over the dataset's frames -> one record a frame::
+    """Run the model over the dataset's frames -> one record a frame (with ``progress`` a
+    tqdm bar ``eval <split>``, ``eval <split> -<dropped>`` when sensors are dropped)::
 
         {"frame_id", "frame" (t2s.data.vod.Frame), "boxes" (K, 7) LiDAR, "scores" (K,),
          "labels" (K,) class names, "top1_box" (7,), "top1_score", "top1_label",
@@ -70,7 +71,9 @@ def predict(model, dataset, cfg: Config, drop=(), max_frames: int = 0, device="c
     chunks = range(0, n, bs)
     if progress:
         from tqdm.auto import tqdm
-        chunks = tqdm(chunks, desc=f"eval {dataset.split}", dynamic_ncols=True)
+        chunks = tqdm(chunks, desc=f"eval {dataset.split}"
+                      + (f" {_drop_name(drop)}" if drop else ""), unit="batch",
+                      dynamic_ncols=True)
     out = []
     for start in chunks:
         frames, samples = zip(*(dataset.item(i) for i in range(start, min(start + bs, n))))
@@ -227,7 +230,8 @@ def evaluate_checkpoint(checkpoint, split: str | None = None, drop=(), drop_each
         if m in drop or m not in present or len(present) < 2:
             continue
         d = tuple(drop) + (m,)
-        r = predict(model, ds, cfg, drop=d, max_frames=max_frames, device=device)
+        r = predict(model, ds, cfg, drop=d, max_frames=max_frames, device=device,
+                    progress=progress)
         write_kitti(r, out_dir / f"pred_drop-{m}")
         notes += prediction_notes(r, cfg.eval.score_threshold, what=f"with the {m} dropped")
         scores = score_records(r)
