@@ -56,12 +56,20 @@ Resuming with changed options
     ``{"step": s, "key": ..., "old": ..., "new": ...}`` (the new value holds from step ``s``
     on), the ``resume`` record of the log lists them, and one line on stderr says so.
 
+Console (``progress=True``, rank 0)
+    A tqdm bar over what bounds the run: ``max_steps`` steps; else the seconds of the
+    ``time_budget_s`` (a time budget alone: the step count is shown beside it); else
+    ``epochs`` x steps per epoch.  Each periodic evaluation prints one line of its headline
+    numbers, and the run ends with a short summary (steps, training time, the final loss and
+    the final evaluation's numbers when it evaluated).
+
 Log (``RUN_DIR/log.jsonl``), one JSON object a line, ``"event"`` one of ``start``,
 ``train`` (step, epoch, lr, losses, step/data seconds, train_time_s), ``eval`` (metrics),
 ``checkpoint``, ``resume`` (with ``config_changes`` when options changed), ``end``.
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import json
@@ -436,6 +444,51 @@ def record_resume(out_dir, cfg: Config, step: int, changes, announce: bool = Tru
     return records
 
 
+#: the headline numbers of an evaluation on the console: (metric key, label); all in %
+HEADLINE = (("EAA_mAP", "EAA mAP"), ("DCA_mAP", "DCA mAP"), ("EAA_mAOS", "EAA mAOS"),
+            ("Acc@0.25", "Acc@0.25"), ("Acc@0.5", "Acc@0.5"))
+
+
+def metrics_line(metrics: dict) -> str:
+    """An evaluation's headline numbers in one line (any other numbers when it has none of
+    :data:`HEADLINE`: an ``evaluate_fn`` of one's own)."""
+    def num(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    parts = [f"{label} {metrics[k]:.2f}" for k, label in HEADLINE if num(metrics.get(k))]
+    if parts:
+        return ", ".join(parts) + " (%)"
+    other = [f"{k} {v:.4g}" for k, v in metrics.items() if num(v)][:6]
+    return ", ".join(other) if other else "no metrics"
+
+
+def losses_text(losses: dict) -> str:
+    """``total`` and the main terms of one step's losses (no auxiliary layers, no counts)."""
+    total = losses.get("total", float("nan"))
+    terms = [f"{k} {v:.3f}" for k, v in losses.items()
+             if k not in ("total", "aux", "num_targets") and "_aux" not in k]
+    return f"{total:.3f}" + (f" ({', '.join(terms)})" if terms else "")
+
+
+def summary_text(summary: dict) -> str:
+    """The console summary of a finished run (:meth:`Trainer.run`'s dict): one line of steps,
+    time and loss, and one of the final evaluation when there was one."""
+    stop = {"time_budget_s": " (the time budget)", "epochs": " (the epochs)"}.get(
+        summary.get("stopped_by"), "")
+    line = (f"done: {summary['step']} steps{stop}, {summary['train_time_s']:.1f} s of "
+            f"training ({summary['wall_s']:.1f} s in all)")
+    if summary.get("losses"):
+        n = summary.get("loss_steps") or 0
+        line += f"; final loss {losses_text(summary['losses'])}"
+        if n > 1 and summary.get("loss_mean") is not None:
+            line += f"; mean of the last {n} steps {summary['loss_mean']:.3f}"
+    ev = summary.get("eval")
+    if ev:
+        line += (f"\nfinal evaluation (step {ev['step']}): "
+                 + metrics_line({k: v for k, v in ev.items() if k != "step"}))
+    return line
+
+
 def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
           evaluate_fn=None, keep_model: bool = False) -> dict:
     """Train ``cfg`` into ``out_dir``; returns a summary dict (rank 0's view; this process's
@@ -443,6 +496,12 @@ def train(cfg: Config, out_dir, resume: bool = False, progress: bool = True,
 
     ``evaluate_fn(model, cfg, max_frames) -> dict`` runs the periodic evaluations (default:
     :func:`t2s.engine.infer.evaluate_model` on ``data.val_split``).
+
+    ``progress``: the console reports of rank 0 (the tqdm bar, a line per periodic
+    evaluation, the closing summary: see the module's "Console"); off, the run prints nothing
+    but a resume's notice of changed options.  The summary holds ``eval`` (the last
+    evaluation's metrics and step, None without one) and ``stopped_by`` (``max_steps``,
+    ``time_budget_s``, ``epochs``, or None when stopped by a signal).
 
     SIGINT / SIGTERM raise :class:`TrainingInterrupted` after saving the last finished step
     (see :class:`StopSignals`).
@@ -474,6 +533,8 @@ class Trainer:
         state = self._checkpoint_to_resume(resume)
         self._build()
         self.step, self.epoch, self.skip, self.train_time, self.last = 0, 0, 0, 0.0, {}
+        self.console, self.bar_seconds, self.last_eval = False, False, None
+        self.recent_totals = collections.deque(maxlen=20)   # the closing summary's loss
         if state is not None:
             self._restore(state)
         else:
@@ -583,9 +644,9 @@ class Trainer:
         """Train to the end (or a stop signal), checkpoint, evaluate; the summary."""
         tcfg, dist = self.tcfg, self.dist
         bar, t_run = None, time.perf_counter()
-        if progress and dist.main:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=self.total, initial=self.step, desc="train", dynamic_ncols=True)
+        self.console = bool(progress and dist.main)
+        if self.console:
+            bar = self._progress_bar()
             self.signals.on_exit(bar.close)
         set_train_mode(self.model, tcfg.norm_eval)
         every = tcfg.eval_every_s
@@ -598,7 +659,7 @@ class Trainer:
             bar.close()
         self.save_checkpoint(self.step, self.epoch, self.skip)
         if tcfg.eval_at_end and not self.signals.requested(dist):
-            self.evaluate()
+            self.evaluate(final=True)
         if self.signals.requested(dist):
             raise self.signals.interrupted()
         # train_time_s: the steps and their data loading over the whole run (resumes included);
@@ -606,11 +667,44 @@ class Trainer:
         summary = {"step": self.step, "epoch": self.epoch, "total_steps": self.total,
                    "train_time_s": round(self.train_time, 3),
                    "wall_s": round(time.perf_counter() - t_run, 3), "losses": self.last,
-                   "world": dist.world, "rank": dist.rank}
+                   "world": dist.world, "rank": dist.rank, "stopped_by": self.stopped_by()}
         self.log.write(event="end", **summary)
+        recent = list(self.recent_totals)
+        summary.update(eval=self.last_eval, loss_steps=len(recent),
+                       loss_mean=float(np.mean(recent)) if recent else None)
+        if self.console:
+            print(summary_text(summary), flush=True)
         if dist.enabled:
             torch.distributed.barrier()
         return summary
+
+    def stopped_by(self):
+        """What ended the run: ``max_steps``, ``time_budget_s`` or ``epochs`` (None: not
+        ended by its budget, e.g. stopped by a signal)."""
+        budget = self.tcfg.time_budget_s
+        if self.tcfg.max_steps > 0 and self.step >= self.tcfg.max_steps:
+            return "max_steps"
+        if budget > 0 and self.train_time >= budget:
+            return "time_budget_s"
+        if self.tcfg.max_steps <= 0 and self.epoch >= self.tcfg.epochs:
+            return "epochs"
+        return None
+
+    def _progress_bar(self):
+        """The tqdm bar over what bounds the run: steps of ``max_steps``; seconds of
+        ``time_budget_s`` (training time, the steps beside it) when the time budget alone
+        bounds it; else ``epochs`` x steps per epoch."""
+        from tqdm.auto import tqdm
+        tcfg = self.tcfg
+        self.bar_seconds = tcfg.max_steps <= 0 and tcfg.time_budget_s > 0
+        if self.bar_seconds:
+            budget = float(tcfg.time_budget_s)
+            return tqdm(total=budget, initial=min(self.train_time, budget), desc="train",
+                        unit="s", dynamic_ncols=True,
+                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s "
+                                   "of training [{elapsed}<{remaining}{postfix}]")
+        return tqdm(total=self.total, initial=self.step, desc="train", unit="step",
+                    dynamic_ncols=True)
 
     def out_of_steps_or_time(self) -> bool:
         budget = self.tcfg.time_budget_s
@@ -712,9 +806,16 @@ class Trainer:
                            grad_norm=float(grad_norm), step_s=round(step_s, 4),
                            data_s=round(data_s, 4), train_time_s=round(self.train_time, 3),
                            **last)
+        if "total" in last:
+            self.recent_totals.append(last["total"])
         if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{last.get('total', float('nan')):.3f}", ep=self.epoch)
+            loss = f"{last.get('total', float('nan')):.3f}"
+            if self.bar_seconds:   # seconds of training, clipped to the budget
+                bar.update(max(0.0, min(step_s + data_s, bar.total - bar.n)))
+                bar.set_postfix(collections.OrderedDict(step=step, loss=loss, ep=self.epoch))
+            else:
+                bar.update(1)
+                bar.set_postfix(loss=loss, ep=self.epoch)
 
     def save_checkpoint(self, step: int, epoch: int, batch_in_epoch: int) -> None:
         """Every rank's RNGs gathered, rank 0 writes the checkpoint (atomically); a Ctrl-C
@@ -739,9 +840,10 @@ class Trainer:
             dist.barrier()
             self.signals.saved_step = step
 
-    def evaluate(self) -> None:
+    def evaluate(self, final: bool = False) -> None:
         """Rank 0 evaluates (``evaluate_fn``) and logs the metrics, the torch RNG untouched; a
-        Ctrl-C drops the evaluation (the run then stops)."""
+        Ctrl-C drops the evaluation (the run then stops).  On the console a periodic one
+        prints a line (the ``final`` one is in the closing summary)."""
         if self.dist.main:
             saved = torch.get_rng_state()
             t0 = time.perf_counter()
@@ -753,7 +855,13 @@ class Trainer:
                 metrics = None
             torch.set_rng_state(saved)
             if metrics is not None:
+                eval_s = time.perf_counter() - t0
                 self.log.write(event="eval", step=self.step, train_time_s=round(self.train_time, 3),
-                               eval_s=round(time.perf_counter() - t0, 3), **metrics)
+                               eval_s=round(eval_s, 3), **metrics)
+                self.last_eval = {"step": self.step, **metrics}
+                if self.console and not final:
+                    from tqdm.auto import tqdm
+                    tqdm.write(f"eval at step {self.step} ({eval_s:.1f} s): "
+                               + metrics_line(metrics))
             set_train_mode(self.model, self.tcfg.norm_eval)
         self.dist.barrier()
