@@ -39,9 +39,12 @@ def displayed(monkeypatch):
     return shown
 
 
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
 def _png(obj) -> bytes:
     data = obj.data                      # the raw bytes IPython sends as image/png
-    assert isinstance(data, bytes) and data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert isinstance(data, bytes) and data[:8] == PNG
     return data
 
 
@@ -91,17 +94,31 @@ def test_show_figure_displays_the_written_png_under_agg(tmp_path, displayed, no_
         nbp.show_figure(P, object(), "x.png")
 
 
-def test_explorer_widget_displays_png_outputs(vod_example, displayed, no_pyplot):
+def test_explorer_widget_shows_pngs_as_widget_values_not_outputs(vod_example, displayed,
+                                                                  no_pyplot):
+    """The explorer's figures are Image widget values: nothing is displayed (no output goes
+    into an Output widget, which can hang nbclient: t2s.viz.explorer.build_explorer)."""
     pytest.importorskip("ipywidgets")
+    import ipywidgets as w
+
     from t2s.viz.explorer import Explorer, build_explorer
     ex = Explorer(vod_example, {}, radar="R1")
     ui = build_explorer(ex, display_figures=True)
-    frame_w, prompt_w, _, sensors_w = ui.children[:4]
-    n0 = len(displayed)
+    frame_w, prompt_w, _, sensors_w, view3d_w = ui.children[:5]
+    images = [c for c in ui.children if isinstance(c, w.Image)]
+    assert len(images) == 2
+    first = bytes(images[0].value)
+    assert first[:8] == PNG and len(first) > 10_000
     sensors_w.value = "L+R5"
     frame_w.value = "01047"
-    images = [o for o in displayed[n0:] if hasattr(o, "_repr_png_")]
-    assert len(images) == 2 and all(len(_png(o)) > 10_000 for o in images)
+    assert bytes(images[0].value) != first and bytes(images[0].value)[:8] == PNG
+    assert bytes(images[1].value) == b"" and images[1].layout.display == "none"  # no model: no panel
+    assert "01047" in ui.children[5].value
+    assert displayed == []                         # nothing sent as an output
+    outputs = [c for c in ui.children if isinstance(c, w.Output)]
+    assert len(outputs) == 1 and outputs[0].outputs == ()
+    view3d_w.value = True                          # the 3D view, only when asked for
+    assert [type(o).__name__ for o in displayed] == ["dict"]
 
 
 def test_notebooks_show_figures_through_show_figure():
@@ -141,17 +158,13 @@ def test_papermill_output_holds_an_image_in_every_figure_cell(nb_path, tmp_path)
     cmd = [sys.executable, "-m", "papermill", str(nb_path), str(out), "--cwd", str(REPO),
            "-k", "python3", "--no-progress-bar", "--execution-timeout", "300",
            "-p", "out_dir", str(tmp_path / "run")]
-    # a notebook runs in 10-45 s here; a cell over 300 s is a hung kernel (seen once on a
-    # loaded machine, not reproduced alone or in this file's sequence): one more try, and a
-    # second hang fails with papermill's message naming the cell
-    for attempt in (1, 2):
-        try:
-            res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
-        except subprocess.TimeoutExpired as exc:
-            res = subprocess.CompletedProcess(cmd, -9, "", f"papermill timed out: {exc}")
-        hung = "timed out" in res.stderr[-3000:] or res.returncode == -9
-        if res.returncode == 0 or not hung or attempt == 2:
-            break
+    # a notebook runs in 10-45 s here; a cell over 300 s is a hung kernel client and fails
+    # with papermill's message naming the cell (no retry: notebook 05 hung this way when its
+    # explorer sent figures into an Output widget, see the widget-state check below)
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
+    except subprocess.TimeoutExpired as exc:
+        res = subprocess.CompletedProcess(cmd, -9, "", f"papermill timed out: {exc}")
     assert res.returncode == 0, res.stderr[-3000:]
     done = json.loads(out.read_text(encoding="utf-8"))
     missing = [i for i, c in enumerate(done["cells"])
@@ -159,3 +172,14 @@ def test_papermill_output_holds_an_image_in_every_figure_cell(nb_path, tmp_path)
     assert not missing, f"{nb_path.name}: figure cells without an image output: {missing}"
     assert sum(_images(c) for c in done["cells"]) >= len(cells)
     assert list((tmp_path / "run").glob("*.png")), "the PNG files were not written"
+    assert not output_widget_outputs(done), (
+        f"{nb_path.name}: outputs went into an Output widget (nbclient, which mimics Output "
+        f"widgets, can then wait forever for a cell's reply): {output_widget_outputs(done)}")
+
+
+def output_widget_outputs(nb: dict) -> dict:
+    """``{model id: outputs}`` of the Output widgets whose saved state holds outputs."""
+    state = (nb.get("metadata", {}).get("widgets", {})
+             .get("application/vnd.jupyter.widget-state+json", {}).get("state", {}))
+    return {k: v["state"]["outputs"] for k, v in state.items()
+            if v.get("model_name") == "OutputModel" and v.get("state", {}).get("outputs")}

@@ -5,8 +5,9 @@ points.
 
 The work is done by plain functions (:meth:`Explorer.view`) that return figures and numbers;
 the ipywidgets layer (:func:`build_explorer`) only wires widgets to them, so the callbacks are
-tested headless: build the ``interactive``, set a child widget's value, read ``.result``
-(REFERENCE.md §7). No widget is nested inside an Output widget (that breaks nbval).
+tested headless: build the widgets, set a child widget's value, read ``.result``
+(REFERENCE.md §7). Figures reach the browser as Image widget values, never as outputs sent
+into an Output widget (that can hang headless runs: :func:`build_explorer`).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from ..data.vod import VoDRoot, with_prompt
 from ..geometry import box_corners, project_to_image, transform_points
 from ..notebook_params import resolve
 from ..sensors import parse_sensors
-from .canvas import png_output, subplots, to_png
+from .canvas import subplots, to_png
 from .frame import EDGES, draw_frame
 from .heatmaps import _bev_axes, _draw_boxes, sampling_points, top_queries
 from .scene3d import display_plotly, frame_geometries, to_plotly
@@ -153,46 +154,75 @@ class Explorer:
 
 def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
                    display_figures: bool = True, show_3d: bool = False):
-    """An ``ipywidgets.interactive`` over :meth:`Explorer.view`.
+    """The explorer's widgets over :meth:`Explorer.view`: an ``ipywidgets.VBox``.
 
-    Children: frame (Dropdown), prompt (Text, empty = the frame's own), checkpoint
-    (Dropdown), sensors (Dropdown), 3D view (Checkbox). ``.result`` holds the last
-    :meth:`Explorer.view` dict (its ``figure_3d`` is always built).
+    Children, in order: frame (Dropdown), prompt (Text, empty = the frame's own), checkpoint
+    (Dropdown), sensors (Dropdown), 3D view (Checkbox), then what they show: a message
+    (HTML), the image + BEV figure (Image), the gates + sampling figure (Image) and the 3D
+    view (Output, used only while the box is ticked). Each change of a control calls
+    :meth:`Explorer.view` once; ``.result`` holds the last view dict (its ``figure_3d`` is
+    always built) and ``.update()`` redraws.
 
-    The 3D view is off by default, and the result dict is not auto-displayed: a plotly
-    figure (or the dict's long repr) displayed inside the interactive's Output widget
-    leaves nbclient (papermill / nbval, i.e. headless runs) waiting for an execute reply
-    that never comes (seen with ipykernel 7, ipywidgets 8.1). Tick the box in JupyterLab,
-    or show ``result["figure_3d"]`` in a cell of its own (notebooks/05_explorer does).
+    Why no ``interactive`` and no Output widget for the figures: a headless client
+    (nbclient: papermill, ``pytest --nbval`` does not) mimics every Output widget, and each
+    output the kernel sends into one makes it send the widget's new state back on the shell
+    socket while it awaits the cell's execute reply on that same socket; now and then
+    (2 runs in 7 of notebook 05, every run of a cell that displays a few images into an
+    Output) that reply is never seen and the run waits forever on an idle kernel. Widget
+    values (Image bytes, HTML text) go one way, kernel to client, and cannot do that. The
+    3D view is the one output sent into an Output widget, and only when the box is ticked
+    (off by default; ``result["figure_3d"]`` shows it in a cell of its own).
     """
+    import html
+
     import ipywidgets as w  # lazy: widgets only in a notebook kernel
 
     frame_ids = list(frame_ids or explorer.frame_ids)
     if not frame_ids:
         raise ValueError("the explorer needs at least one frame id")
+    controls = [
+        w.Dropdown(options=frame_ids, value=frame_ids[0], description="frame"),
+        w.Text(value="", placeholder="type a new prompt (empty: the frame's own)",
+               description="prompt", continuous_update=False),
+        w.Dropdown(options=[NO_MODEL, *explorer.checkpoints], description="model",
+                   value=next(iter(explorer.checkpoints), NO_MODEL)),
+        w.Dropdown(options=list(sensor_sets), value=sensor_sets[0], description="sensors"),
+        w.Checkbox(value=show_3d, description="3D view"),
+    ]
+    frame_w, prompt_w, ckpt_w, sensors_w, view3d_w = controls
+    message = w.HTML(value="")
+    image = w.Image(format="png", layout=w.Layout(max_width="100%"))
+    image_model = w.Image(format="png", layout=w.Layout(max_width="100%"))
+    out_3d = w.Output()
+    ui = w.VBox([*controls, message, image, image_model, out_3d])
+    ui.result, state = None, {"shown_3d": False}
 
-    def show(frame, prompt, checkpoint, sensors, view_3d):
-        res = explorer.view(frame, prompt, checkpoint, sensors)
+    def update(change=None):
+        try:
+            res = explorer.view(frame_w.value, prompt_w.value, ckpt_w.value, sensors_w.value)
+        except Exception as e:   # shown in the widget (a frontend change has no cell), raised
+            message.value = f"<b style='color:#d62728'>{html.escape(repr(e))}</b>"
+            raise
+        ui.result = res
         if display_figures:
-            from IPython.display import display  # lazy: only inside a kernel
-            print(f"frame {frame}: {res['prompt']!r}  {res['message']}")
-            # PNG bytes rendered here, on the callback's thread, from Figures pyplot does
-            # not know: nothing else in the kernel can redraw them half-way
-            display(png_output(to_png(res["figure"], tight=False)))
-            if view_3d:
+            message.value = html.escape(f"frame {res['frame'].frame_id}: {res['prompt']!r}  "
+                                        f"{res['message']}")
+            image.value = to_png(res["figure"], tight=False)
+            has_model = res["figure_model"] is not None
+            image_model.value = to_png(res["figure_model"]) if has_model else b""
+            image_model.layout.display = None if has_model else "none"
+        if view3d_w.value:        # the only output sent into an Output widget (see above)
+            with out_3d:
+                out_3d.clear_output(wait=True)
                 display_plotly(res["figure_3d"])
-            if res["figure_model"] is not None:
-                display(png_output(to_png(res["figure_model"])))
+            state["shown_3d"] = True
+        elif state["shown_3d"]:
+            out_3d.clear_output()
+            state["shown_3d"] = False
         return res
 
-    # auto_display off: the result dict is for callers (and tests), not for the Output widget
-    return w.interactive(
-        show, {"auto_display": False},
-        frame=w.Dropdown(options=frame_ids, value=frame_ids[0], description="frame"),
-        prompt=w.Text(value="", placeholder="type a new prompt (empty: the frame's own)",
-                      description="prompt", continuous_update=False),
-        checkpoint=w.Dropdown(options=[NO_MODEL, *explorer.checkpoints], description="model",
-                              value=next(iter(explorer.checkpoints), NO_MODEL)),
-        sensors=w.Dropdown(options=list(sensor_sets), value=sensor_sets[0],
-                           description="sensors"),
-        view_3d=w.Checkbox(value=show_3d, description="3D view"))
+    for c in controls:
+        c.observe(update, names="value")
+    ui.update = update
+    update()
+    return ui

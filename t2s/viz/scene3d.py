@@ -149,9 +149,8 @@ def _plain(obj):
 def plotly_bundle(fig) -> dict:
     """A plotly figure as a display bundle with plain JSON lists.
 
-    Why: inside an ipywidgets Output (the explorer's ``interactive``), displaying a plotly
-    figure whose arrays plotly sends binary-encoded (``bdata``) leaves nbclient (papermill,
-    nbval) waiting for an execute reply that never comes; plain lists display fine.
+    Plain lists display in any frontend (and in an Output widget, where the explorer's 3D
+    view goes when ticked), whatever plotly's binary encoding (``bdata``) of the arrays.
     """
     d = fig.to_dict()
     return {"application/vnd.plotly.v1+json": {"data": _plain(d["data"]),
