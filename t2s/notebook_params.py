@@ -31,7 +31,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from t2s.io import atomic_write_bytes, atomic_write_json
+from t2s.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from t2s.viz.canvas import png_output, to_png
 
 #: the comment papermill writes at the top of the cell it injects (papermill's default)
@@ -362,14 +362,17 @@ def read_metrics(run: Path) -> dict:
 
 
 def save_figure(params: Params, fig, name: str, dpi: int = 110) -> Path:
-    """Save a matplotlib figure as PNG (atomically) or a plotly figure as HTML in
-    ``<run_dir>/<name>``; returns the path. :func:`show_figure` also displays it."""
+    """Save a matplotlib figure as PNG or a plotly figure as HTML in ``<run_dir>/<name>``
+    (atomically); returns the path. :func:`show_figure` also displays it.
+
+    The HTML embeds plotly.js (about 4.7 MB a file) rather than loading it from a CDN, so
+    the view opens in a browser without network access."""
     path = Path(params.run_dir) / name
     if hasattr(fig, "savefig"):
         atomic_write_bytes(path, to_png(fig, dpi=dpi))
-    elif hasattr(fig, "write_html"):
+    elif hasattr(fig, "to_html"):
         path = path.with_suffix(".html")
-        fig.write_html(str(path), include_plotlyjs="cdn")
+        atomic_write_text(path, fig.to_html(include_plotlyjs=True, full_html=True))
     else:
         raise TypeError(f"cannot save a {type(fig).__name__} as a figure")
     return path
