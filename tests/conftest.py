@@ -17,3 +17,10 @@ def vod_example() -> Path:
         pytest.skip(f"real VoD example frames not found at {VOD_EXAMPLE} "
                     f"(set T2S_VOD_EXAMPLE to their folder)")
     return VOD_EXAMPLE
+
+
+@pytest.fixture(autouse=True)
+def _private_sample_cache(tmp_path_factory, monkeypatch):
+    """Presets with a sample cache (lite) write into a per-session folder, not the user's
+    ~/.cache/t2s (t2s.data.dataset.user_cache_root)."""
+    monkeypatch.setenv("T2S_CACHE", str(tmp_path_factory.getbasetemp() / "t2s-cache"))

@@ -509,14 +509,14 @@ def test_cache_follows_the_frame_files_and_the_options(tmp_path):
 
 
 def test_cache_folder_of_a_config(tmp_path):
-    from pathlib import Path
     from types import SimpleNamespace
 
     import yaml
 
     from t2s.config import CONFIG_DIR
-    from t2s.data.dataset import cache_folder
-    assert cache_folder(SimpleNamespace(root="data/r", cache_dir=".c")) == Path("data/r/.c")
+    from t2s.data.dataset import cache_folder, user_cache_root
+    # a relative cache folder lies in the user's cache folder, never in the data root
+    assert cache_folder(SimpleNamespace(root="data/r", cache_dir=".c")) == user_cache_root() / ".c"
     assert cache_folder(SimpleNamespace(root="r", cache_dir=str(tmp_path))) == tmp_path
     assert cache_folder(SimpleNamespace(root="r", cache_dir="")) is None
     presets = {n: yaml.safe_load((CONFIG_DIR / f"{n}.yaml").read_text()) for n in ("lite", "tiny")}

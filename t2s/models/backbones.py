@@ -29,6 +29,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..io import state_dict_mismatch
+from .conv import pointwise_conv
 from .efficientnet import build_efficientnet_lite0
 from .norm import batch_norm_eval, freeze_batch_norm, init_conv_bn
 
@@ -50,7 +51,8 @@ def _conv3x3(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
 
 
 def _conv1x1(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
-    return nn.Conv2d(cin, cout, 1, stride=stride, bias=False)
+    # strided 1x1 convolutions go round oneDNN's heap-corrupting kernel (t2s.models.conv)
+    return pointwise_conv(cin, cout, stride, bias=False)
 
 
 class BasicBlock(nn.Module):

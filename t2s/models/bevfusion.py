@@ -92,6 +92,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .conv import check_index
 from .encoders import build_encoders, present_modalities
 from .fusion import sample_keep
 from .heads import HEADS, HeadSpec
@@ -182,6 +183,7 @@ def bev_pool(depth: torch.Tensor, context: torch.Tensor, cells: torch.Tensor, gr
     prob = depth.flatten(2)                                       # (B, D, HW)
     offset = torch.arange(b, device=cells.device)[:, None, None] * n
     rows = cells.flatten(2) + offset                              # (B, D, HW) rows of `out`
+    check_index(rows, b * n, "bev_pool (BEV cells of the frustum points)")
     out = ctx.new_zeros(b * n, c)
     step = max(1, chunk // max(1, b * h * w * c))
     for d0 in range(0, d, step):

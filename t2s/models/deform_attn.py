@@ -31,6 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .conv import check_index
+
 
 PROJECT_FIRST_RATIO = 8.0   # see project_first
 
@@ -139,6 +141,7 @@ class _Sample(torch.autograd.Function):
                 idx.append(torch.where(inside, cy * w + cx, 0).long())
                 wts.append(wgt * inside.to(wgt))
             idx, wts = torch.cat(idx, 1), torch.cat(wts, 1)              # (B, 4n), corner-major
+            check_index(idx, h * w, "deformable sampling backward (map pixels)")
             vals = (grad.reshape(b, c, 1, n) * wts.view(b, 1, 4, n).to(grad.dtype)).view(b, c, 4 * n)
             if ctx.acc.buf is None:
                 ctx.acc.buf = torch.zeros_like(m, memory_format=torch.contiguous_format)

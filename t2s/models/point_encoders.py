@@ -31,6 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .backbones import FPN
+from .conv import check_index, pointwise_conv
 
 __all__ = ["PAPER_POINT_RANGE", "Voxels", "voxelize", "grid_size", "scatter_mean", "scatter_max",
            "PillarFeatureNet", "PillarScatter", "sparse_conv2d", "BEVBackbone", "LidarEncoder", "RadarEncoder",
@@ -350,6 +351,8 @@ def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny
                     # index_select, not feats[sel]: its backward is an index_add_ where
                     # indexing's is an accumulating index_put_, 1.5x slower here (9 taps)
                     products.append(feats.index_select(0, sel) @ weight[:, :, dy, dx].t())
+    for tgt in targets:
+        check_index(tgt, cells + 1, "sparse_conv2d (output cells of the pillars)")
     if channels_last:
         out = feats.new_zeros(cells + 1, cout)
         for tgt, prod in zip(targets, products):
@@ -368,7 +371,9 @@ def sparse_conv2d(feats: torch.Tensor, coords: torch.Tensor, batch_size: int, ny
 
 
 def _conv_bn_relu(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False),
+    conv = (pointwise_conv(cin, cout, stride, bias=False) if kernel == 1 else   # t2s.models.conv
+            nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False))
+    return nn.Sequential(conv,
                          nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01), nn.ReLU(inplace=True))
 
 
