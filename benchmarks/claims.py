@@ -283,7 +283,7 @@ def train_and_evaluate(arm: str, seed: int, args) -> dict:
     atomic_write_json(marker, spec)
     env = _env(args.threads)
     train_cmd = [sys.executable, "-m", "t2s", "train", "--config", preset_of(arm, args), "--out",
-                 str(run_dir), "--no-progress", *(["--resume"] if resume else []),
+                 str(run_dir), "--exist-ok", "--no-progress", *(["--resume"] if resume else []),
                  *run_overrides(arm, seed, args)]
     t0 = time.time()
     _call(train_cmd, env, run_dir / "train.out")

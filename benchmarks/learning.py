@@ -119,7 +119,7 @@ def train_run(name, overrides, root, args, out: Path) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(marker, spec)
     cmd = [sys.executable, "-m", "t2s", "train", "--config", args.preset, "--out", str(run_dir),
-           "--no-progress", *(["--resume"] if resume else []), *base, *overrides]
+           "--exist-ok", "--no-progress", *(["--resume"] if resume else []), *base, *overrides]
     env = _env(args.threads)
     print("+", " ".join(cmd), flush=True)
     t0 = time.time()

@@ -2,13 +2,18 @@
 
 Each command module defines ``add_arguments(parser)`` and ``run(args) -> int``. A command's
 own errors are printed by :func:`main` as one ``error: ...`` line on stderr (exit 2): the
-project's error types (:data:`USER_ERRORS`) and Ctrl-C (``interrupted``, exit 130); any other
-exception is a bug and keeps its traceback.
+project's error types (:data:`USER_ERRORS`, among them a command's refusal of its arguments
+or of an output it cannot write, :class:`t2s.commands.usage.UsageError`) and Ctrl-C
+(``interrupted``, exit 130); any other exception is a bug and keeps its traceback.
+
+Config overrides (``key=value``) may stand anywhere on the line of a command that takes them
+(a module with ``OVERRIDES = "<dest>"``): those argparse leaves over are added to that list.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import signal
 import sys
 
@@ -39,7 +44,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 #: imported a module cannot have raised its error), so the CLI stays quick to start.
 USER_ERRORS = ("t2s.errors:DataError", "t2s.config:ConfigError",
                "t2s.engine.checkpoint:CheckpointError", "t2s.models.text:TextEncoderError",
-               "t2s.sweep:SweepError")
+               "t2s.sweep:SweepError", "t2s.commands.usage:UsageError")
 
 
 def user_error_types() -> tuple:
@@ -56,6 +61,10 @@ def one_line(exc: BaseException) -> str:
     """An error message on one line (the lines of a multi-line message joined by "; ")."""
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     return "; ".join(lines) or type(exc).__name__
+
+
+#: a dotted config override, ``train.lr=3e-4`` (not a path such as ``runs/a=1``)
+OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z0-9_]+)*=")
 
 
 def main(argv=None) -> int:
@@ -75,9 +84,20 @@ def _main(argv) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and argv[0] in COMMANDS else None
     parser = build_parser(command)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
     if args.command is None:
+        if extra:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
         parser.print_help()
         return 0
     module = importlib.import_module(COMMANDS[args.command][0])
+    dest = getattr(module, "OVERRIDES", None)
+    # key=value overrides after an option (`... data.root=X --out R train.max_steps=3`):
+    # argparse fills the positional list once and leaves the later ones over
+    overrides = [a for a in extra if dest and OVERRIDE.match(a)]
+    unknown = [a for a in extra if a not in overrides]
+    if unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    if overrides:
+        setattr(args, dest, list(getattr(args, dest) or []) + overrides)
     return int(module.run(args) or 0)

@@ -164,6 +164,10 @@ def test_main_prints_project_errors_and_ctrl_c_in_one_line_and_keeps_bugs(monkey
     monkeypatch.setattr(info, "run", raising(DataError("x.txt:3: bad field")))
     assert main(["info", "root"]) == 2
     assert _one_error_line(capsys) == "error: x.txt:3: bad field"
+    from t2s.commands.usage import UsageError
+    monkeypatch.setattr(info, "run", raising(UsageError("--out x/y: cannot be created")))
+    assert main(["info", "root"]) == 2
+    assert _one_error_line(capsys) == "error: --out x/y: cannot be created"
     monkeypatch.setattr(info, "run", raising(ZeroDivisionError("a bug")))
     with pytest.raises(ZeroDivisionError):  # not a user error: the traceback stays
         main(["info", "root"])

@@ -17,6 +17,14 @@ from t2s.data.vod import VoDRoot
 from t2s.viz.frame import frame_title
 
 
+def _one_error_line(capsys) -> str:
+    """The one line a failed command printed on stderr (nothing on stdout)."""
+    cap = capsys.readouterr()
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and not cap.out, cap
+    return lines[0]
+
+
 def test_help_lists_info_and_show():
     out = subprocess.run([sys.executable, "-m", "t2s", "--help"], capture_output=True, text=True,
                          check=True).stdout
@@ -85,13 +93,15 @@ def test_show_bev_only_and_errors(vod_example, tmp_path, capsys):
     out = tmp_path / "bev.png"
     assert main(["show", str(vod_example), "01047", "--sensors", "lidar", "radar",
                  "--out", str(out)]) == 0
+    assert "sensors lidar radar; radar R1" in capsys.readouterr().out
     with Image.open(out) as im:
         assert im.size[0] < 1000  # BEV panel alone
     assert main(["show", str(vod_example), "01047", "--radar", "R5", "--out", str(out)]) == 2
-    assert "radar_5frames" in capsys.readouterr().out
+    assert "radar_5frames" in _one_error_line(capsys)
     assert main(["show", str(vod_example), "99999", "--out", str(out)]) == 2
-    assert "frame 99999 is in no split" in capsys.readouterr().out
+    assert "frame 99999 is in no split" in _one_error_line(capsys)
     assert main(["show", str(vod_example), "01047", "--sensors", "sonar"]) == 2
+    assert "unknown sensor 'sonar'" in _one_error_line(capsys)
 
 
 def test_show_tmp_root_with_prompt(tmp_path):
@@ -109,4 +119,47 @@ def test_show_tmp_root_with_prompt(tmp_path):
 def test_commands_report_bad_root(tmp_path, capsys, cmd):
     args = [cmd, str(tmp_path)] + (["00001"] if cmd == "show" else [])
     assert main(args) == 2
-    assert "lidar/training: folder is missing" in capsys.readouterr().out
+    assert "lidar/training: folder is missing" in _one_error_line(capsys)
+
+
+# -- a chosen sensor the frame lacks (issue 27, item 9) -------------------------------------------
+@pytest.fixture
+def tiny_root(tmp_path):
+    from engine_root import make_tiny_root
+    return make_tiny_root(tmp_path / "root", n_train=2, n_val=1)
+
+
+def test_show_without_the_camera_image_warns_and_lists_the_sensors_drawn(tiny_root, tmp_path,
+                                                                         capsys):
+    image = tiny_root / "lidar" / "training" / "image_2" / "00001.png"
+    image.unlink()
+    out = tmp_path / "s.png"
+    assert main(["show", str(tiny_root), "00001", "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    missing = tiny_root / "lidar" / "training" / "image_2" / "00001.jpg"
+    assert cap.err == (f"warning: frame 00001 has no camera image: {missing} (nor .png, .jpeg) "
+                       f"is missing; drawing without the camera\n")
+    assert cap.out.endswith("; sensors lidar radar; radar R5)\n")
+    with Image.open(out) as im:
+        assert im.size[0] < 1000  # the BEV alone
+    # the camera alone: nothing to draw, one error line, no file
+    out.unlink()
+    assert main(["show", str(tiny_root), "00001", "--sensors", "camera", "--out", str(out)]) == 2
+    line = _one_error_line(capsys)
+    assert "frame 00001 has no camera image" in line and "nothing else to draw" in line
+    assert not out.exists()
+    # a frame with its image still draws the camera
+    assert main(["show", str(tiny_root), "00000", "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "sensors camera lidar radar; radar R5)" in cap.out and not cap.err
+
+
+def test_show_without_a_radar_folder_says_so(tiny_root, tmp_path, capsys):
+    import shutil
+    shutil.rmtree(tiny_root / "radar_5frames")
+    out = tmp_path / "s.png"
+    assert main(["show", str(tiny_root), "00000", "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert cap.err.startswith(f"warning: {tiny_root}: no radar folder") and \
+        cap.err.endswith("; drawing without the radar\n") and len(cap.err.splitlines()) == 1
+    assert "sensors camera lidar)" in cap.out

@@ -149,5 +149,5 @@ def test_evaluate_kitti_command_prints_table_and_writes_json(tmp_path, capsys):
     assert res["EAA"]["Car"]["3d_R40"] == pytest.approx(100 / 40)
     assert res["EAA"]["mAP_3d_R40"] == pytest.approx(100 / 40 / 3)
     assert main(["evaluate-kitti", str(gt), str(tmp_path / "nope")]) == 2
-    assert "error:" in capsys.readouterr().out
+    assert "error:" in capsys.readouterr().err
     assert main(["evaluate-kitti", str(gt), str(pred), "--missing", "skip"]) == 0

@@ -5,6 +5,7 @@ and a report in which no box passed the score threshold."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -64,7 +65,7 @@ def test_real_line_missing_h_is_refused_by_show(vod_copy, tmp_path, capsys):
                                         r"\(h, w, l\) must be positive \(this line has 15 fields"):
         VoDRoot(vod_copy, radar="R1").frame("00549")
     assert main(["show", str(vod_copy), "00549", "--out", str(tmp_path / "s.png")]) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert out.startswith("error: ") and "00549.txt:2: field 'l'" in out
     assert len(out.strip().splitlines()) == 1 and not (tmp_path / "s.png").exists()
 
@@ -157,7 +158,7 @@ def test_evaluate_kitti_refuses_an_implausible_ground_truth_line(tmp_path, capsy
     (gt / "00000.txt").write_text(GOOD + "\n" + _set(GOOD, "w", "-0.7") + "\n")
     (pred / "00000.txt").write_text(GOOD + "\n")
     assert main(["evaluate-kitti", str(gt), str(pred)]) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "00000.txt:2: field 'w' is -0.7: box sizes (h, w, l) must be positive" in out
 
 
@@ -182,7 +183,7 @@ def test_evaluate_kitti_reads_the_pixel_scale_of_the_root_holding_gt(synth6, tmp
     assert "under 25 px tall are ignored (--min-height)" in capsys.readouterr().out
     assert main(["evaluate-kitti", str(gt), str(pred), "--min-height", "25",
                  "--pixel-scale", "1"]) == 2
-    assert "error: give --min-height or --pixel-scale, not both" in capsys.readouterr().out
+    assert "error: give --min-height or --pixel-scale, not both" in capsys.readouterr().err
     plain = tmp_path / "plain"                          # folders outside any root: VoD's 40 px
     shutil.copytree(gt, plain)
     assert main(["evaluate-kitti", str(plain), str(pred)]) == 0
@@ -206,10 +207,10 @@ def test_notebook_data_root_names_the_differing_parameters_and_the_way_out(synth
 
 
 def test_synth_command_names_the_differing_parameters(synth6, capsys):
-    with pytest.raises(SystemExit, match=r"other parameters \(frames: 6 written, 7 asked; "
-                                         r"image_scale: 0\.25 written, 0\.5 asked\)"):
-        main(["synth", str(synth6), "--frames", "7", "--frames-per-scene", "2",
-              "--image-scale", "0.5", "--quiet"])
+    assert main(["synth", str(synth6), "--frames", "7", "--frames-per-scene", "2",
+                 "--image-scale", "0.5", "--quiet"]) == 2
+    assert re.search(r"^error: .*other parameters \(frames: 6 written, 7 asked; "
+                     r"image_scale: 0\.25 written, 0\.5 asked\)", capsys.readouterr().err)
 
 
 # -- 4. small scene-split roots ---------------------------------------------------------------
@@ -253,7 +254,7 @@ def test_empty_prompt_file_is_an_error_naming_it(tmp_path, capsys):
     with pytest.raises(DataError, match=rf"^{p}: prompt file is empty"):
         vod.frame("00002")
     assert main(["show", str(root), "00002", "--out", str(tmp_path / "s.png")]) == 2
-    assert f"error: {p}: prompt file is empty" in capsys.readouterr().out
+    assert f"error: {p}: prompt file is empty" in capsys.readouterr().err
 
 
 def test_typed_empty_prompt_is_a_value_error(tmp_path):
@@ -343,10 +344,10 @@ def test_failed_synth_leaves_no_new_folder(tmp_path, monkeypatch, capsys):
               "--quiet"])
     assert not out.exists()
     monkeypatch.setattr(writer, "generate_frame", flaky)
-    with pytest.raises(SystemExit, match=r"^interrupted: 1 of 3 frames written to .*; rerun "
-                                         r"the same command to finish$"):
-        main(["synth", str(out), "--frames", "3", "--workers", "1", "--image-scale", "0.1",
-              "--quiet"])
+    assert main(["synth", str(out), "--frames", "3", "--workers", "1", "--image-scale", "0.1",
+                 "--quiet"]) == 130
+    assert re.fullmatch(r"interrupted: 1 of 3 frames written to .*; rerun the same command to "
+                        r"finish\n", capsys.readouterr().err)
     assert len(list((out / "lidar" / "training" / "prompt_meta").glob("*.json"))) == 1
 
 

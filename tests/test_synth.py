@@ -226,6 +226,7 @@ def test_radar_folders_link_into_lidar(root):
             assert p.resolve() == (root / "lidar" / "training" / kind).resolve()
 
 
-def test_cli_rejects_bad_scale(tmp_path):
-    with pytest.raises(SystemExit, match="image-scale"):
-        cli_main(["synth", str(tmp_path / "x"), "--frames", "2", "--image-scale", "0"])
+def test_cli_rejects_bad_scale(tmp_path, capsys):
+    assert cli_main(["synth", str(tmp_path / "x"), "--frames", "2", "--image-scale", "0"]) == 2
+    assert capsys.readouterr().err.startswith("error: --image-scale")
+    assert not (tmp_path / "x").exists()

@@ -213,8 +213,8 @@ def test_roots_of_another_version_are_refused_with_the_way_out(root, tmp_path, c
     cap = capsys.readouterr()
     err = (cap.out + cap.err).strip()         # `t2s info` prints its errors on stdout
     assert err.startswith("error: ") and "python -m t2s synth NEW_ROOT" in err and "\n" not in err
-    with pytest.raises(SystemExit, match="written by synthetic generator version 1"):
-        cli_main(["synth", str(old), "--frames", "24", "--seed", "11", "--quiet"])
+    assert cli_main(["synth", str(old), "--frames", "24", "--seed", "11", "--quiet"]) == 2
+    assert "written by synthetic generator version 1" in capsys.readouterr().err
     # a hand-made synth.json (not the generator's) is not a version question
     (old / "synth.json").write_text(json.dumps({"image_scale": 0.05}))
     assert VoDRoot(old, radar=None).pixel_scale == 0.05

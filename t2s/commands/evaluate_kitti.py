@@ -11,10 +11,13 @@ the JSON ``{"EAA": {"Car": {"3d_R11", "3d_R40", "bev_R11", "bev_R40", "2d_R11", 
 below 100 (:func:`t2s.eval.vod_protocol.perfect_ap`), and a ``warning:`` line containing
 "capped" is printed (and kept in ``warnings``) for each.  The 40 px height rule is applied in the label images' pixels: ``40 * S`` for
 a root whose ``synth.json`` records ``image_scale`` S (found above GT_DIR), or as set by
-``--pixel-scale`` / ``--min-height``; the output says which rule was applied.
+``--pixel-scale`` / ``--min-height``; the output says which rule was applied.  The printed
+table is in percent (its first line says so), as the JSON.  Errors are one ``error:`` line on
+stderr (exit 2); a ``--json`` file that cannot be written is refused before the evaluation.
 """
 from __future__ import annotations
 
+import sys
 import warnings
 
 from ..data.vod import read_pixel_scale, root_of
@@ -23,6 +26,8 @@ from ..eval.kitti_io import load_folders
 from ..eval.notes import capped_notes
 from ..eval.vod_protocol import MIN_HEIGHT, evaluate_vod
 from ..io import atomic_write_json
+from .outdir import check_writable
+from .usage import raise_os_error
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 
@@ -50,8 +55,13 @@ def add_arguments(parser) -> None:
                              "reproduce the vod-tudelft 1.0.3 package (its debug offset is 0.01)")
 
 
+UNITS = ("3D AP, mAP, mAOS and BEV AP in % (0-100); R11 / R40: 11 / 40 recall positions "
+         "(the paper reports R11)")
+
+
 def format_table(res: dict, classes=CLASSES) -> str:
-    """The results table: one row per region (R11, as the paper reports) plus R40 rows."""
+    """The results table: one row per region (R11, as the paper reports) plus R40 rows, under
+    a line giving the units (%)."""
     head = (["Region"] + [f"{c} 3D" for c in classes] + ["mAP", "mAOS"]
             + [f"{c} BEV" for c in classes])
     rows = []
@@ -63,7 +73,7 @@ def format_table(res: dict, classes=CLASSES) -> str:
                         + [f"{r[c][f'bev_{suffix}']:.3f}" for c in classes])
     widths = [max(len(x[i]) for x in [head] + rows) for i in range(len(head))]
     fmt = lambda row: "  ".join(v.rjust(w) if i else v.ljust(w) for i, (v, w) in enumerate(zip(row, widths)))
-    return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows])
+    return "\n".join([UNITS, fmt(head), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows])
 
 
 def height_rule(gt_dir, min_height=None, pixel_scale=None) -> dict:
@@ -109,6 +119,8 @@ def describe_height_rule(rule: dict) -> str:
 
 def run(args) -> int:
     frames = None
+    if args.json:
+        check_writable(args.json, "--json", folder=False)
     try:
         if args.frames:
             from pathlib import Path
@@ -124,7 +136,7 @@ def run(args) -> int:
         for w in caught:
             print(f"warning: {w.message}")
     except DataError as e:
-        print(f"error: {e}")
+        print(f"error: {e}", file=sys.stderr)
         return 2
     res = evaluate_vod(gts, preds, devkit_offset=args.devkit_offset, min_height=rule["min_height"])
     print(f"{len(ids)} frames, {sum(map(len, gts))} ground-truth and {sum(map(len, preds))} "
@@ -137,6 +149,9 @@ def run(args) -> int:
     res["height_rule"] = rule
     res["warnings"] = capped
     if args.json:
-        atomic_write_json(args.json, res)
+        try:
+            atomic_write_json(args.json, res)
+        except OSError as e:
+            raise_os_error(e, f"--json {args.json}: cannot write")
         print(f"wrote {args.json}")
     return 0

@@ -12,6 +12,11 @@
 
 Both act on any exception, KeyboardInterrupt included, and re-raise it.  Under ``torchrun``
 only rank 0 removes anything.
+
+* :func:`check_writable` (every command with an output): refuses, before any work, an output
+  that cannot be written -- a folder wanted where a file is, a parent that is a regular file,
+  a first existing folder this process may not write into (read-only folder or file system)
+  -- with a one-line :class:`~t2s.commands.usage.UsageError`.
 """
 from __future__ import annotations
 
@@ -20,6 +25,8 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+
+from .usage import UsageError
 
 
 def _missing_parents(path: Path) -> list:
@@ -30,6 +37,37 @@ def _missing_parents(path: Path) -> list:
             break
         out.append(p)
     return out
+
+
+def check_writable(path, what: str, folder: bool) -> Path:
+    """``path`` when it can be written as a folder (``folder``) or a file; else UsageError.
+
+    ``what`` names the option in the message (``--out``, ``--json``, ``OUT``).  Nothing is
+    created; an existing folder or file is fine (a file is replaced atomically beside itself).
+    """
+    p = Path(path)
+    if str(path) == "":
+        raise UsageError(f"{what}: empty path")
+    if p.is_dir():
+        if not folder:
+            raise UsageError(f"{what} {p}: is a folder; give a file name")
+        base = p
+    else:
+        if p.exists() or p.is_symlink():
+            if folder:
+                raise UsageError(f"{what} {p}: is a file, not a folder; give a folder")
+        base = p.absolute().parent
+    for anc in [base, *base.parents]:
+        if anc.is_dir():
+            break
+        if anc.exists() or anc.is_symlink():
+            raise UsageError(f"{what} {p}: cannot be created, {anc} is a file, not a folder")
+    else:  # pragma: no cover - the root folder exists
+        return p
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise UsageError(f"{what} {p}: cannot write into {anc} (permission denied or a "
+                         f"read-only file system)")
+    return p
 
 
 def _remove_empty(dirs) -> None:
