@@ -97,14 +97,15 @@ def data_root(path, synthetic_frames: int = 0, seed: int = 0, image_scale: float
 # --------------------------------------------------------------------------------------
 # Runs, models, prediction
 # --------------------------------------------------------------------------------------
-def load_run(checkpoint, device: str = "cpu"):
-    """(model in eval mode, Config) from a checkpoint file or a run folder."""
+def load_run(checkpoint, device: str = "cpu", with_state: bool = False):
+    """(model in eval mode, Config) from a checkpoint file or a run folder; with
+    ``with_state`` also the checkpoint's own dict (its ``step``, ``train_time_s``, ...)."""
     state = load_checkpoint(resolve(checkpoint), map_location=device)
     cfg = config_from_dict(state["config"], source=state.get("path", str(checkpoint)))
     model = build_model(cfg.model)
     load_model_state(model, state)
     model.to(device).eval()
-    return model, cfg
+    return (model, cfg, state) if with_state else (model, cfg)
 
 
 def frame_batch(frame, cfg) -> dict:
@@ -144,9 +145,21 @@ class RunPredictor:
     def cfg(self):
         return self._load()[1]
 
+    @property
+    def steps(self) -> int:
+        """The optimisation steps the checkpoint was trained for."""
+        self._load()
+        return self._steps
+
+    def describe(self) -> str:
+        """What the model is, for a figure: ``"8 steps, dim 32, 2 layers"``."""
+        m = self.cfg.model
+        return f"{self.steps} steps, dim {m.dim}, {m.num_layers} layers"
+
     def _load(self):
         if self._loaded is None:
-            self._loaded = load_run(self.checkpoint, self.device)
+            model, cfg, state = load_run(self.checkpoint, self.device, with_state=True)
+            self._loaded, self._steps = (model, cfg), int(state.get("step") or 0)
         return self._loaded
 
     def __call__(self, frame, sensors: str) -> dict:

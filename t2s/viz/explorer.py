@@ -85,7 +85,9 @@ class Explorer:
             res["message"] = (f"{checkpoint}: {len(res['detections']['boxes'])} boxes kept"
                               + (f", dropped {'+'.join(drop)}" if drop else ""))
         boxes = res["detections"]["boxes"][: self.top_k] if pred is not None else None
-        res["figure"] = self._figure_2d(frame, mods, boxes)
+        note = (f"model {checkpoint}" if pred is not None else "ground truth only"
+                if checkpoint in (None, "", NO_MODEL) else f"model {checkpoint} cannot run")
+        res["figure"] = self._figure_2d(frame, mods, boxes, note=note)
         res["figure_3d"] = to_plotly(frame_geometries(frame, mods, boxes),
                                      title=f"frame {frame.frame_id}")
         if pred is not None:
@@ -103,8 +105,8 @@ class Explorer:
         except ValueError:
             return None
 
-    def _figure_2d(self, frame, mods, pred):
-        fig = draw_frame(frame, mods, width_px=1100)
+    def _figure_2d(self, frame, mods, pred, note=None):
+        fig = draw_frame(frame, mods, width_px=1100, note=note)
         if pred is not None and len(pred):
             ax_bev = fig.axes[1] if ("camera" in mods and frame.image_path is not None) \
                 else fig.axes[0]

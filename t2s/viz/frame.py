@@ -35,10 +35,32 @@ def _colour(name) -> str:
     return CLASS_COLOURS.get(str(name), "#ffffff")
 
 
-def frame_title(frame, radar_label=None, width=150) -> str:
-    head = (f"frame {frame.frame_id} ({frame.split}) - LiDAR {len(frame.lidar):,} pts"
-            + (f", radar {radar_label} {len(frame.radar):,} pts" if radar_label else "")
-            + f", {len(frame.boxes)} referred box{'es' if len(frame.boxes) != 1 else ''}")
+def sensor_set(sensors, radar_label=None) -> str:
+    """Modalities -> their sensor-set string (``("camera", "lidar")`` -> ``"C+L"``; radar as
+    ``radar_label``, e.g. ``R5``, or ``R``)."""
+    tokens = {"camera": "C", "lidar": "L", "radar": radar_label or "R"}
+    return "+".join(tokens[m] for m in ("camera", "lidar", "radar") if m in set(sensors))
+
+
+def frame_title(frame, radar_label=None, width=150, sensors=None, note=None) -> str:
+    """Two lines (and more for a long prompt): what the figure shows, then the prompt.
+
+    With ``sensors`` (the drawn modalities) the first line names the sensor set and counts
+    the points of the drawn sensors only; ``note`` ends it (e.g. the model's name)."""
+    boxes = f"{len(frame.boxes)} referred box{'es' if len(frame.boxes) != 1 else ''}"
+    if sensors is None:
+        head = (f"frame {frame.frame_id} ({frame.split}) - LiDAR {len(frame.lidar):,} pts"
+                + (f", radar {radar_label} {len(frame.radar):,} pts" if radar_label else "")
+                + f", {boxes}")
+    else:
+        parts = (["camera"] if "camera" in sensors else []) \
+            + ([f"LiDAR {len(frame.lidar):,} pts"] if "lidar" in sensors else []) \
+            + ([f"radar {radar_label or ''} {len(frame.radar):,} pts".replace("  ", " ")]
+               if "radar" in sensors else [])
+        head = (f"frame {frame.frame_id} ({frame.split}) - sensors "
+                f"{sensor_set(sensors, radar_label)} ({', '.join(parts)}) - {boxes}")
+    if note:
+        head += f" - {note}"
     prompt = frame.prompt if frame.prompt else "(no prompt in this root)"
     return head + "\n" + "\n".join(textwrap.wrap(f'"{prompt}"' if frame.prompt else prompt, width))
 
@@ -152,8 +174,9 @@ def _radar_origin_lidar(frame) -> np.ndarray:
 
 
 def draw_frame(frame, sensors=("camera", "lidar", "radar"), bev_range=BEV_RANGE,
-               width_px=1400, dpi=100):
-    """Figure of ``frame``: camera view (when the camera is chosen and present) + BEV."""
+               width_px=1400, dpi=100, note=None):
+    """Figure of ``frame``: camera view (when the camera is chosen and present) + BEV; the
+    title names the sensor set drawn (:func:`frame_title`), then ``note``."""
     sensors = tuple(sensors)
     with_cam = "camera" in sensors and frame.image_path is not None
     fig_w = width_px / dpi  # inches
@@ -189,8 +212,9 @@ def draw_frame(frame, sensors=("camera", "lidar", "radar"), bev_range=BEV_RANGE,
         cb.set_label("radar v_r compensated (m/s)", fontsize=7)
         cb.ax.tick_params(labelsize=6)
     radar_label = frame.radar_choice if "radar" in sensors and frame.radar_choice else None
-    fig.suptitle(frame_title(frame, radar_label, width=int(fig_w * 11)), fontsize=9,
-                 y=0.995, va="top")
+    drawn = tuple(m for m in sensors if m != "camera" or with_cam)
+    fig.suptitle(frame_title(frame, radar_label, width=int(fig_w * 11), sensors=drawn,
+                             note=note), fontsize=9, y=0.995, va="top")
     return fig
 
 

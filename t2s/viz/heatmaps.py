@@ -101,12 +101,16 @@ def bev_responses(model, batch, drop=(), index: int = 0) -> dict:
     return resp
 
 
-def _bev_axes(ax, bev_range=BEV_RANGE):
+def _bev_axes(ax, bev_range=BEV_RANGE, labels: bool = True):
+    """A bird's-eye view in the LiDAR frame: x (forward) up, y (left) to the left, metres."""
     x0, x1, y0, y1 = bev_range
     ax.set_xlim(y1, y0)
     ax.set_ylim(x0, x1)
     ax.set_aspect("equal")
     ax.tick_params(labelsize=7)
+    if labels:
+        ax.set_xlabel("y (m, left +)", fontsize=8)
+        ax.set_ylabel("x (m, forward)", fontsize=8)
 
 
 def _draw_boxes(ax, boxes, colour="w", lw=1.2):
@@ -170,17 +174,28 @@ def sampling_points(outputs, modality: str, queries, pc_range, index: int = 0):
 
 
 def plot_sampling(panels: dict, boxes=None, lidar=None, bev_range=BEV_RANGE, title=None):
-    """``panels``: {name: (xy (K, 2), weights (K,))}, e.g. LRPS and MAFS side by side."""
-    fig, axes = subplots(1, len(panels), figsize=(3.6 * len(panels), 3.8))
-    for ax, (name, (xy, w)) in zip(np.atleast_1d(axes), panels.items()):
+    """``panels``: {name: (xy (K, 2) metres, weights (K,)) or None}, e.g. LRPS and MAFS side by
+    side on the same BEV axes (LiDAR grey, referred boxes blue, marker area by weight); a
+    panel given None says it has no sampling points (no model of that kind)."""
+    fig, axes = subplots(1, max(1, len(panels)), figsize=(3.8 * max(1, len(panels)), 4.0),
+                         sharex=True, sharey=True, squeeze=False)
+    for i, (ax, (name, pts)) in enumerate(zip(axes[0], panels.items())):
         if lidar is not None and len(lidar):
             ax.scatter(lidar[:, 1], lidar[:, 0], s=0.1, c="0.7", linewidths=0, rasterized=True)
-        w = np.asarray(w, dtype=float)
-        size = 4 + 60 * w / max(float(w.max()), 1e-9) if len(w) else 4
-        ax.scatter(xy[:, 1], xy[:, 0], s=size, c="#d62728", alpha=0.6, linewidths=0)
         if boxes is not None:
             _draw_boxes(ax, boxes, "#1f77b4", lw=1.5)
         _bev_axes(ax, bev_range)
+        if i:
+            ax.set_ylabel("")
+        if pts is None:
+            ax.text(0.5, 0.5, f"{name}:\nno sampling points\n(no such model given)",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=8)
+            ax.set_title(name, fontsize=9)
+            continue
+        xy, w = pts
+        w = np.asarray(w, dtype=float)
+        size = 4 + 60 * w / max(float(w.max()), 1e-9) if len(w) else 4
+        ax.scatter(xy[:, 1], xy[:, 0], s=size, c="#d62728", alpha=0.6, linewidths=0)
         ax.set_title(f"{name}: {len(xy)} sampling points", fontsize=9)
     if title:
         fig.suptitle(_wrap(title, fig), fontsize=9)

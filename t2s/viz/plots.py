@@ -233,17 +233,69 @@ def loss_series(records) -> dict:
     return series
 
 
+#: TSFormer's loss terms in the order they take colours (t2s.models.losses); a term keeps
+#: its colour from run to run, other models' terms come after them
+LOSS_ORDER = ("total", "ground", "aux", "heatmap", "cls", "l1", "giou", "class")
+_AUX = re.compile(r"^(?P<base>.+)_aux(?P<k>\d+)$")
+_AUX_STYLES = ("--", ":", "-.", (0, (5, 1, 1, 1)))
+
+
+def _loss_key(name: str):
+    """Sort key of a loss name: its term in :data:`LOSS_ORDER` (others alphabetical after),
+    the term before its auxiliary copies, those by decoder layer."""
+    m = _AUX.match(name)
+    base, k = (m.group("base"), int(m.group("k"))) if m else (name, -1)
+    return (LOSS_ORDER.index(base) if base in LOSS_ORDER else len(LOSS_ORDER), base, k)
+
+
+def loss_styles(names) -> dict:
+    """``{loss name: (colour, linestyle, linewidth)}``, a colour of its own for every name.
+
+    Each term of :data:`LOSS_ORDER` has its own of tab10's hues, whatever else was logged;
+    other terms take the two left, then tab20b's, alphabetically; a decoder layer's auxiliary copy
+    ``<term>_aux<k>`` takes a lighter shade of its term's hue (tab20's light shade for layer
+    0, between the two for layer 1, ...) and a dashed, dotted, ... line."""
+    from matplotlib import colormaps
+
+    names = sorted(dict.fromkeys(names), key=_loss_key)
+    others = sorted({_loss_key(n)[1] for n in names} - set(LOSS_ORDER))
+    bases = [*LOSS_ORDER, *others]        # a known term's hue never depends on the others
+    tab20, tab20b = colormaps["tab20"].colors, colormaps["tab20b"].colors
+
+    def shades(i):   # (dark, light): tab20 holds tab10's hues (even) and their light shades
+        pal, j = (tab20, i) if i < 10 else (tab20b, (i - 10) % 10)
+        return np.array(pal[2 * j]), np.array(pal[2 * j + 1])
+    out = {}
+    for n in names:
+        _, base, k = _loss_key(n)
+        dark, light = shades(bases.index(base))
+        if k < 0:
+            out[n] = (tuple(map(float, dark)), "-", 2.2 if n == "total" else 1.3)
+        else:
+            f = (1.0, 0.5, 0.75, 0.25)[k % 4]
+            out[n] = (tuple(map(float, dark + f * (light - dark))),
+                      _AUX_STYLES[k % len(_AUX_STYLES)], 1.0)
+    return out
+
+
 def plot_loss_curves(records) -> "Figure":
+    """Every loss term of the ``train`` events against the step (log scale); each name its
+    own colour (:func:`loss_styles`), the legend outside the axes, on the right."""
     series = loss_series(records)
-    fig, ax = subplots(figsize=(6.5, 3.2))
-    for k, (s, v) in sorted(series.items(), key=lambda kv: kv[0] != "total"):
-        ax.plot(s, v, lw=2.0 if k == "total" else 1.0, label=k)
+    styles = loss_styles(series)
+    ncol = 1 if len(series) <= 12 else 2
+    fig, ax = subplots(figsize=(6.0 + 1.3 * ncol, 3.4))
+    for k, (colour, ls, lw) in styles.items():
+        s, v = series[k]
+        ax.plot(s, v, color=colour, ls=ls, lw=lw, label=k, zorder=3 if k == "total" else 2)
     ax.set_xlabel("step")
-    ax.set_ylabel("loss")
+    ax.set_ylabel("loss (log scale)")
     ax.set_yscale("log")
     ax.set_title("Training losses")
+    ax.grid(True, which="major", lw=0.4, alpha=0.5)
     if series:
-        ax.legend(fontsize=7, ncol=2)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+                  fontsize=7, ncol=ncol, frameon=False, handlelength=2.6)
     fig.tight_layout()
     return fig
 
@@ -371,20 +423,92 @@ def table_csv(head, body) -> str:
     return buf.getvalue()
 
 
+def _overlap(a, b) -> float:
+    """Area shared by two display-space boxes ``(x0, y0, x1, y1)``."""
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    return max(0.0, w) * max(0.0, h)
+
+
+def place_labels(ax, xy, labels, colours=None, fontsize: float = 7, pad: float = 2.0) -> list:
+    """Annotate the data points ``xy`` with ``labels`` so that no label covers another label
+    or a point (a simple repel): each label, in turn, takes the first free spot on rings of
+    8 positions around its point (nearest ring first; a thin leader line from the second
+    ring on), else the spot that overlaps least; spots leaving the axes count as taken.
+    ``colours``: one per label (its point's), else black. Call after the axes' limits and
+    the figure's layout are final. Returns the annotations."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = ax.figure
+    renderer = (fig.canvas if hasattr(fig.canvas, "get_renderer")
+                else FigureCanvasAgg(fig)).get_renderer()
+    pts = ax.transData.transform(np.asarray(xy, float).reshape(-1, 2))
+    scale = fig.dpi / 72.0                                  # points -> pixels
+    r_pt = 4.0                                              # a marker's half size (points)
+    taken = [(x - r_pt * scale, y - r_pt * scale, x + r_pt * scale, y + r_pt * scale)
+             for x, y in pts]
+    frame = ax.get_window_extent(renderer)
+    dirs = [(1, 1), (1, -1), (-1, 1), (-1, -1), (1, 0), (-1, 0), (0, 1), (0, -1)]
+    out = []
+    colours = list(colours) if colours is not None else ["k"] * len(pts)
+    for (px, py), text, colour in zip(pts, labels, colours):
+        probe = ax.text(0.5, 0.5, text, fontsize=fontsize, transform=ax.transAxes)
+        bb = probe.get_window_extent(renderer)
+        probe.remove()
+        w, h = bb.width + 2 * pad * scale, bb.height + 2 * pad * scale
+        best = None
+        for ring in (6.0, 16.0, 28.0, 42.0, 58.0):
+            for dx, dy in dirs:
+                cx = px + dx * ring * scale + (w / 2 if dx > 0 else -w / 2 if dx < 0 else 0)
+                cy = py + dy * ring * scale + (h / 2 if dy > 0 else -h / 2 if dy < 0 else 0)
+                box = (cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2)
+                cost = sum(_overlap(box, t) for t in taken)
+                if box[0] < frame.x0 or box[2] > frame.x1 or box[1] < frame.y0 \
+                        or box[3] > frame.y1:
+                    cost += w * h
+                if best is None or cost < best[0]:
+                    best = (cost, box, ring, (cx - px) / scale, (cy - py) / scale)
+                if cost == 0:
+                    break
+            if best[0] == 0:
+                break
+        _, box, ring, ox, oy = best
+        taken.append(box)
+        arrow = dict(arrowstyle="-", lw=0.5, color="0.5", shrinkA=0, shrinkB=3) \
+            if ring > 6.0 else None
+        out.append(ax.annotate(text, ax.transData.inverted().transform((px, py)),
+                               xytext=(ox, oy), textcoords="offset points", ha="center",
+                               va="center", fontsize=fontsize, color=colour,
+                               arrowprops=arrow))
+    return out
+
+
 def plot_accuracy_latency(rows, label_keys=("run",)) -> "Figure":
-    """EAA mAP against latency (ms per frame) for every ok run (paper Fig. stat_figures a)."""
+    """EAA mAP against latency (ms per frame) for every ok run (paper Fig. stat_figures a):
+    a colour per run, labels placed clear of each other and of the points
+    (:func:`place_labels`)."""
+    from matplotlib import colormaps
+
     pts = [(r, _num(r.get("latency_ms")), _num(r.get("EAA.mAP"))) for r in rows
            if r.get("status") == "ok"]
     pts = [p for p in pts if p[1] is not None and p[2] is not None]
-    fig, ax = subplots(figsize=(5.5, 3.5))
-    for r, lat, ap in pts:
-        ax.scatter(lat, ap, s=30)
-        ax.annotate(" ".join(str(r.get(k)) for k in label_keys), (lat, ap), fontsize=7,
-                    xytext=(3, 3), textcoords="offset points")
+    fig, ax = subplots(figsize=(6.5, 4.0))
+    colours = colormaps["tab10" if len(pts) <= 10 else "tab20"].colors
+    for i, (_, lat, ap) in enumerate(pts):
+        ax.scatter(lat, ap, s=30, color=colours[i % len(colours)], zorder=3)
     ax.set_xlabel("latency (ms / frame)")
-    ax.set_ylabel("EAA mAP")
+    ax.set_ylabel("EAA mAP (3D AP R11, %)")
     ax.set_title("Accuracy against latency" + ("" if pts else " (no timed runs)"))
+    if pts:
+        xs, ys = np.array([p[1] for p in pts]), np.array([p[2] for p in pts])
+        for lo, hi, setter in ((xs.min(), xs.max(), ax.set_xlim),
+                               (ys.min(), ys.max(), ax.set_ylim)):
+            span = (hi - lo) or max(abs(hi), 1.0) * 0.1
+            setter(lo - 0.35 * span, hi + 0.35 * span)   # room for the labels inside
     fig.tight_layout()
+    place_labels(ax, [(p[1], p[2]) for p in pts],
+                 [" ".join(str(r.get(k)) for k in label_keys) for r, _, _ in pts],
+                 [colours[i % len(colours)] for i in range(len(pts))])
     return fig
 
 
