@@ -52,8 +52,8 @@ BUDGET = {
     "eval_max_frames": 0,     # 0: the whole validation split
     "notebook_frames": 2,     # frames shown by the qualitative notebook
     "mafs_steps": 8,          # notebook 04's MAFS panel: a tiny MAFS model of these steps
-    "rest_seconds": 120,      # evaluation + notebooks at the reference rate (README: 57 s,
-                              # before modality dropout had its three passes)
+    "rest_seconds": 120,      # evaluation + notebooks at the reference rate (the README's
+                              # run: 25 + 32 s; room for notebook 04's MAFS model)
     "total_minutes": 30,      # the promise: all stages together on 2 quiet cores
 }
 
