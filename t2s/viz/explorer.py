@@ -197,6 +197,7 @@ def build_explorer(explorer: Explorer, frame_ids=None, sensor_sets=SENSOR_SETS,
     image_model = w.Image(format="png", layout=w.Layout(max_width="100%"))
     out_3d = w.Output()
     ui = w.VBox([*controls, message, image, image_model, out_3d])
+    ui.add_class("t2s-explorer")     # a stable selector for browser checks
     ui.result, state = None, {"shown_3d": False}
 
     def update(change=None):
