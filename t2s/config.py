@@ -15,6 +15,8 @@ folder alone.
 """
 from __future__ import annotations
 
+import copy
+
 import dataclasses
 import difflib
 import typing
@@ -373,5 +375,21 @@ def load_config(name_or_path, overrides=()) -> Config:
     return cfg.validate(str(path) + (" + overrides" if overrides else ""))
 
 
+# Options added after runs were stored, with the value those runs were trained with: a stored
+# config that lacks one gets that value, so an old run still loads and still means what it did.
+LEGACY_DEFAULTS = {("model", "modality_norm"): "none", ("model", "box_init"): "zero",
+                   ("train", "loss", "giou_yaw"): "free"}
+
+
 def config_from_dict(d: dict, source: str = "<checkpoint>") -> Config:
+    """A stored run's config (checkpoint, config.yaml); options it predates take their
+    :data:`LEGACY_DEFAULTS` value."""
+    d = copy.deepcopy(d)
+    for path, value in LEGACY_DEFAULTS.items():
+        node = d.get(path[0])
+        if not isinstance(node, dict):
+            continue                        # no such section stored: nothing to read as old
+        for key in path[1:-1]:
+            node = node.setdefault(key, {})
+        node.setdefault(path[-1], value)
     return Config.from_dict(d, source=source)

@@ -39,6 +39,12 @@ VARIANTS = {
                                  "model.fusion=gmu", "model.sensors=L+R3"]),
 }
 
+#: the options added with the TSFormer fixes, at the values that build the earlier model: the
+#: numbers recorded before them must hold with these (the new defaults are recorded apart)
+EARLIER = ["model.modality_norm=none", "model.box_init=zero", "train.loss.giou_yaw=free"]
+VARIANTS = {name: (preset, overrides + EARLIER) for name, (preset, overrides) in VARIANTS.items()}
+VARIANTS.update({"tiny_fixed": ("tiny", []), "lite_fixed": ("lite", [])})
+
 SEED = 7
 
 
@@ -86,6 +92,9 @@ def digest(name: str) -> dict:
 
 
 RECORDED = {
+    # the defaults after the TSFormer fixes (modality_norm, box_init, giou_yaw)
+    'lite_fixed': {'layout': 'cfce6b96276e3c80', 'params': 417493.15811188926, 'params_sq': 32132922.902703457, 'params_ordered': 65359850.63572879, 'logits': -837.2793366909027, 'boxes': 4323.599979400635, 'class_logits': -10734.687864542007, 'ref_points': 262.6874994337559, 'loss_total': 45.292938232421875, 'loss_keys': 'aux,class,class_aux0,class_aux1,cls,cls_aux0,cls_aux1,giou,giou_aux0,giou_aux1,ground,heatmap,l1,l1_aux0,l1_aux1,num_targets,total', 'detections': 60, 'det_scores': 0.48281257366761565, 'det_labels': '46d45900dfd0babb'},
+    'tiny_fixed': {'layout': 'd397f96e4a784354', 'params': 2831.0630221917586, 'params_sq': 1057794.8602645276, 'params_ordered': 425845.6249653237, 'logits': -142.8873906135559, 'boxes': 860.8000345230103, 'class_logits': -1962.7634270191193, 'ref_points': 48.50000008940697, 'loss_total': 26.507965087890625, 'loss_keys': 'aux,class,class_aux0,cls,cls_aux0,giou,giou_aux0,ground,heatmap,l1,l1_aux0,num_targets,total', 'detections': 16, 'det_scores': 0.22670692298561335, 'det_labels': '29bfb79dc6db395f'},
     'lite': {'layout': '5d5c0fb7bce3ba66', 'params': 416914.15811188926, 'params_sq': 32132343.902703457, 'params_ordered': 65059762.11326795, 'logits': -829.2384631633759, 'boxes': 4143.599979400635, 'class_logits': -10705.548055171967, 'ref_points': 262.6874994337559, 'loss_total': 45.20457077026367, 'loss_keys': 'aux,class,class_aux0,class_aux1,cls,cls_aux0,cls_aux1,giou,giou_aux0,giou_aux1,ground,heatmap,l1,l1_aux0,l1_aux1,num_targets,total', 'detections': 60, 'det_scores': 0.5045780511572957, 'det_labels': '3f2f609c1eb692cb'},
     'lite_resnet': {'layout': '4910ad48c3092f93', 'params': 5676.853439551207, 'params_sq': 1068320.9942392118, 'params_ordered': 1053218.5519618792, 'logits': -880.9569606781006, 'boxes': 6596.4001750946045, 'class_logits': -10720.691311120987, 'ref_points': 310.59375101327896, 'loss_total': 42.03506088256836, 'loss_keys': 'aux,class,class_aux0,class_aux1,cls,cls_aux0,cls_aux1,giou,giou_aux0,giou_aux1,ground,heatmap,l1,l1_aux0,l1_aux1,num_targets,total', 'detections': 11, 'det_scores': 0.0678441934287548, 'det_labels': '31a2d04f00597f9d'},
     'tiny': {'layout': '0bddb12714b12044', 'params': 2637.0630221917586, 'params_sq': 1057600.8602645276, 'params_ordered': 367855.34642906877, 'logits': -144.57234907150269, 'boxes': 828.8000345230103, 'class_logits': -1954.7806689739227, 'ref_points': 48.50000008940697, 'loss_total': 26.68509292602539, 'loss_keys': 'aux,class,class_aux0,cls,cls_aux0,giou,giou_aux0,ground,heatmap,l1,l1_aux0,num_targets,total', 'detections': 16, 'det_scores': 0.22465147450566292, 'det_labels': '8b3f05db568fab91'},

@@ -77,8 +77,10 @@ def test_sensor_string_parsed_once():
 
 def test_resume_accepts_a_checkpoint_written_before_the_loss_section(tmp_path):
     """Earlier checkpoints hold ``train.loss`` as the mapping of the keys set (often {}); the
-    defaults they leave out are what that run used, so resuming it is no config change."""
-    cfg = load_config("tiny")
+    defaults they leave out are what that run used, so resuming it is no config change (the
+    options added later count at the values such a run had: t2s.config.LEGACY_DEFAULTS)."""
+    cfg = load_config("tiny", ["model.modality_norm=none", "model.box_init=zero",
+                               "train.loss.giou_yaw=free"])
     old = cfg.to_dict()
     old["train"]["loss"] = {}
     check_resume_config({"config": old, "path": "ckpt"}, cfg.to_dict())

@@ -65,6 +65,9 @@ QUERY_INITS = ("learned", "heatmap")
 CLASS_RULES = ("head", "prompt")
 CLS_LOSSES = ("bce", "focal")
 GIOU_ENCLOSING = ("min_rect", "aligned")
+GIOU_YAW = ("detach", "target", "free")
+MODALITY_NORMS = ("layer", "none")
+BOX_INITS = ("unit_cos", "zero")
 
 
 @dataclass
@@ -126,6 +129,11 @@ class ModelConfig:
     #   dynamic_gated_graph: text into
     #   every FPN level of every present modality (the baselines)
     text_queries: bool = True           # global text into the initial queries (TSFormer)
+    modality_norm: str = "layer"        # layer: a LayerNorm per modality on the sampled
+    #   features O_m before every fusion, so a dense modality's magnitude cannot swamp the
+    #   others (t2s.models.decoder.CrossStage) | none: O_m as sampled (runs before this option)
+    box_init: str = "unit_cos"          # unit_cos: the box head starts at (sin, cos) = (0, 1),
+    #   yaw 0 with a defined gradient | zero: every code 0 (t2s.models.heads)
 
     # -- round trip ----------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -205,6 +213,8 @@ class ModelConfig:
         choice("class_rule", CLASS_RULES)
         choice("head", HEADS.names())
         choice("text_fpn", TEXT_FPNS.names())
+        choice("modality_norm", MODALITY_NORMS)
+        choice("box_init", BOX_INITS)
         HEADS.get(self.head).check(self)
         if self.camera_depth not in (18, 34, 50, 101, 152):
             raise ValueError(f"model.camera_depth must be one of 18/34/50/101/152, "
@@ -257,13 +267,17 @@ class LossConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     giou_enclosing: str = "min_rect"    # min_rect (smallest enclosing BEV rectangle) | aligned
+    giou_yaw: str = "detach"            # the yaw of the predicted box in the GIoU term: detach
+    #   (the L1 alone trains the angle) | target (the GIoU of the matched target's yaw) |
+    #   free (the GIoU's gradient reaches (sin, cos): runs before this option)
 
     def validate(self) -> "LossConfig":
         """Raise ValueError naming ``train.loss.<field>``; returns self."""
         for name in ("w_cls", "w_l1", "w_iou", "lambda_aux", "w_class", "focal_gamma"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"train.loss.{name} must be >= 0, got {getattr(self, name)!r}")
-        for name, options in (("cls_loss", CLS_LOSSES), ("giou_enclosing", GIOU_ENCLOSING)):
+        for name, options in (("cls_loss", CLS_LOSSES), ("giou_enclosing", GIOU_ENCLOSING),
+                              ("giou_yaw", GIOU_YAW)):
             if getattr(self, name) not in options:
                 raise ValueError(f"train.loss.{name} = {getattr(self, name)!r} is not one of "
                                  f"{list(options)}")

@@ -4,6 +4,7 @@ Layer (post-norm, FUTR3D/DETR3D order)::
 
     q = LN(q + Drop(SelfAttn(q + pos, q + pos, q)))
     O = sampler(q + pos, ref, ctx)                    LRPS / MAFS / DETR3D, {m: (B, Nq, C)}
+    O_m = LN_m(O_m)                                   model.modality_norm = "layer"
     q = LN(q + Drop(fusion(O, text, q)))              SPMA / sum / ...
     q = LN(q + Drop(FFN(q)))
 
@@ -22,6 +23,20 @@ Layout (``ModelConfig.layout``):
   decoder"): the configured sampler + fusion run once on the initial queries
   (``q = LN(q + F_SPMA)``), followed by plain layers whose cross-attention is text-free
   deformable sampling (``lrps:no_modulation``) with ``sum`` fusion.
+
+Modality normalisation (``model.modality_norm``, a choice where the paper is silent). LRPS
+samples the sensor maps as their encoders leave them (TSFormer has no text FPN to normalise
+them), so the sampled features differ in scale by modality: at initialisation the camera's
+EfficientNet FPN gives mean |O_m| of 15-26 against 1.4-4.4 for LiDAR and radar, and in
+training it grows to about 300 while LiDAR stays below 10. Eq. 12's sum
+``sum_m alpha_m O_m`` is then the camera's whatever the gates say, and the gate learns to
+shut the LiDAR out. SPMA exists to keep "dense camera responses from overwhelming the sparse
+yet decisive radar signal", so by default (``"layer"``) every modality's sampled features pass
+a LayerNorm of their own (learned scale and shift per modality, ``LN_m``) before the fusion:
+the modalities enter Eq. 12 commensurate, and the gates alone weigh them. A LayerNorm rather
+than a fixed scale because the maps' magnitudes drift during training; per modality because
+one shared norm over the sum would leave the drowning in place. ``"none"`` is the earlier
+decoder (stored runs without the option load with it, t2s.config.LEGACY_DEFAULTS).
 """
 from __future__ import annotations
 
@@ -44,24 +59,36 @@ def sine_embed(ref: torch.Tensor, num_feats: int = 128, temperature: float = 100
 
 
 class CrossStage(nn.Module):
-    """Sampler + fusion sub-layer: ``q = LN(q + Drop(fusion(sampler(q + pos, ref), text, q)))``."""
+    """Sampler + fusion sub-layer: ``q = LN(q + Drop(fusion(LN_m(sampler(q + pos, ref)), text,
+    q)))``; ``LN_m`` one LayerNorm per modality of ``modalities`` when ``modality_norm`` is
+    ``"layer"`` (module docstring), none with ``"none"``."""
 
-    def __init__(self, dim, dropout, sampler, fusion):
+    def __init__(self, dim, dropout, sampler, fusion, modalities=(), modality_norm="none"):
         super().__init__()
+        if modality_norm not in ("layer", "none"):
+            raise ValueError(f"modality_norm must be 'layer' or 'none', got {modality_norm!r}")
         self.sampler, self.fusion = sampler, fusion
         self.norm, self.drop = nn.LayerNorm(dim), nn.Dropout(dropout)
+        self.modality_norm = (nn.ModuleDict({m: nn.LayerNorm(dim) for m in modalities})
+                              if modality_norm == "layer" else None)
 
     def forward(self, query, pos, ref, ctx, text):
         outs, sinfo = self.sampler(query + pos, ref, ctx)               # {m: (B, Nq, C)}
+        if self.modality_norm is not None:
+            # O_m = LN_m(O_m); rows the sampler left at zero (a camera query that projects
+            # outside the image) stay zero rather than becoming LN_m's shift
+            outs = {m: self.modality_norm[m](o) * (o != 0).any(-1, keepdim=True).to(o)
+                    for m, o in outs.items()}
         fused, finfo = fuse(self.fusion, outs, text, query, getattr(ctx, "keep", None))
         return self.norm(query + self.drop(fused)), sinfo, finfo
 
 
 class DecoderLayer(nn.Module):
-    def __init__(self, dim, heads, ffn, dropout, sampler, fusion):
+    def __init__(self, dim, heads, ffn, dropout, sampler, fusion, modalities=(),
+                 modality_norm="none"):
         super().__init__()
         self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
-        self.cross = CrossStage(dim, dropout, sampler, fusion)
+        self.cross = CrossStage(dim, dropout, sampler, fusion, modalities, modality_norm)
         self.ffn = FFN(dim, ffn, dropout)
         self.norm1, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.drop1, self.drop3 = nn.Dropout(dropout), nn.Dropout(dropout)

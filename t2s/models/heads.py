@@ -4,8 +4,11 @@
   probability of 0.01;
 * box branch f_box: 8 numbers relative to the query's reference point,
   ``[dx, dy, dz, log w, log h, log l, sin, cos]`` with (dx, dy, dz) added in inverse-sigmoid
-  space of the normalised reference point (:func:`decode_relative`); last layer zero-initialised,
-  so a fresh model predicts its reference points with 1 m cubes;
+  space of the normalised reference point (:func:`decode_relative`); last layer zero-initialised
+  but for the cos entry's bias, 1 with ``box_init="unit_cos"`` (the default), so a fresh model
+  predicts its reference points with 1 m cubes at yaw 0 whose (sin, cos) has unit length: the
+  angle's gradient is defined and moderate from the first step (with ``"zero"``, the earlier
+  start, (sin, cos) = (0, 0) and atan2 has no direction to give);
 * auxiliary class branch: logits over ``num_classes`` (the VoD classes), trained on matched
   queries by the criterion; it gives kept boxes a class for the per-class VoD AP
   (``ModelConfig.class_rule = "head"``).
@@ -67,7 +70,8 @@ class LayerHeads(nn.Module):
     """The three branches for one decoder layer: ``query (B, Nq, C)`` -> logit (B, Nq),
     raw box (B, Nq, 8), class logits (B, Nq, Ncls)."""
 
-    def __init__(self, dim: int, num_classes: int, prior: float = 0.01):
+    def __init__(self, dim: int, num_classes: int, prior: float = 0.01,
+                 box_init: str = "unit_cos"):
         super().__init__()
         self.ref = _mlp(dim, 1, norm=True)
         self.box = _mlp(dim, 8)
@@ -76,6 +80,10 @@ class LayerHeads(nn.Module):
         nn.init.constant_(self.cls[-1].bias, prior_bias(prior))
         nn.init.zeros_(self.box[-1].weight)
         nn.init.zeros_(self.box[-1].bias)
+        if box_init == "unit_cos":
+            nn.init.constant_(self.box[-1].bias[7:8], 1.0)                  # (sin, cos) = (0, 1)
+        elif box_init != "zero":
+            raise ValueError(f"box_init must be 'unit_cos' or 'zero', got {box_init!r}")
 
     def forward(self, query):
         return self.ref(query).squeeze(-1), self.box(query), self.cls(query)
@@ -93,9 +101,11 @@ def decode_relative(raw: torch.Tensor, ref: torch.Tensor, pc_range: torch.Tensor
 class GroundingHeads(nn.Module):
     """One :class:`LayerHeads` per decoder layer (FUTR3D with box refinement: not shared)."""
 
-    def __init__(self, dim: int, num_layers: int, num_classes: int, prior: float = 0.01):
+    def __init__(self, dim: int, num_layers: int, num_classes: int, prior: float = 0.01,
+                 box_init: str = "unit_cos"):
         super().__init__()
-        self.layers = nn.ModuleList(LayerHeads(dim, num_classes, prior) for _ in range(num_layers))
+        self.layers = nn.ModuleList(LayerHeads(dim, num_classes, prior, box_init)
+                                    for _ in range(num_layers))
 
     def forward(self, layer: int, query):
         return self.layers[layer](query)

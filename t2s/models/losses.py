@@ -28,6 +28,17 @@ Choices where the paper is silent (all constructor options):
   the optional class head ``class_logits`` used to label boxes for the per-class VoD AP;
   it is applied on every layer (like the other terms) and averaged over the matched queries.
 * ``lambda_aux`` (default 1, DETR's convention) weights the intermediate layers.
+* The yaw in the GIoU term (``giou_yaw``, ``train.loss.giou_yaw``). The paper regresses the
+  yaw as ``[sin, cos]`` by the L1 (Eq. 25) and adds a 3D GIoU of the boxes; it does not say
+  that the GIoU should move the angle. Left free (``"free"``) it does, and wrongly: the GIoU
+  cannot tell ``(l, w, theta)`` from ``(w, l, theta + pi/2)`` nor a heading from its reverse,
+  and its gradient on ``(sin, cos)`` grows as ``1 / |(sin, cos)|`` (the head starts near the
+  origin), about 760 against the L1's 0.35 at a length of 0.001: early in training the GIoU
+  sets the angle, cars end up turned 90 degrees with length and width swapped, and the L1
+  never pulls them back. Default ``"detach"``: the GIoU of the predicted box whose yaw is
+  detached, so the GIoU trains centre and size in the predicted box's own frame and the L1
+  alone trains the angle. ``"target"``: the GIoU of the predicted centre and size at the
+  matched target's yaw (size learnt in the target's frame whatever the angle).
 
 Inputs (docs/interfaces.md): ``outputs["logits"] (Ld, B, Nq)``, ``outputs["boxes"]
 (Ld, B, Nq, 8)``, optional ``outputs["class_logits"] (Ld, B, Nq, Ncls)``; ``targets`` a list of
@@ -50,7 +61,7 @@ from .box_coder import decode_boxes, encode_boxes
 from .iou3d import giou3d
 from .matcher import HungarianMatcher
 
-__all__ = ["GroundingCriterion", "build_criterion", "sigmoid_focal_loss"]
+__all__ = ["GroundingCriterion", "build_criterion", "sigmoid_focal_loss", "giou_boxes", "GIOU_YAW"]
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 0.25,
@@ -63,6 +74,20 @@ def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float 
     if alpha >= 0:
         loss = loss * (alpha * target + (1 - alpha) * (1 - target))
     return loss
+
+
+GIOU_YAW = ("detach", "target", "free")
+
+
+def giou_boxes(codes: torch.Tensor, targets: torch.Tensor, yaw: str = "detach") -> torch.Tensor:
+    """The predicted boxes (K, 7) the GIoU term sees, from box codes (K, 8) and the matched
+    targets (K, 7): decoded, with the yaw detached (``"detach"``), replaced by the target's
+    (``"target"``) or as predicted (``"free"``); see the module docstring."""
+    boxes = decode_boxes(codes)                                                # (K, 7)
+    if yaw == "free":
+        return boxes
+    angle = boxes[:, 6].detach() if yaw == "detach" else targets[:, 6].to(boxes)
+    return torch.cat([boxes[:, :6], angle[:, None]], 1)
 
 
 @dataclass
@@ -91,14 +116,18 @@ class GroundingCriterion(torch.nn.Module):
                  lambda_aux: float = 1.0, w_class: float = 1.0, cls_loss: str = "bce",
                  focal_alpha: float = 0.25, focal_gamma: float = 2.0,
                  matcher: HungarianMatcher | None = None, giou_enclosing: str = "min_rect",
-                 heatmap_weight: float = 1.0):
+                 heatmap_weight: float = 1.0, giou_yaw: str = "detach"):
         super().__init__()
         if cls_loss not in ("bce", "focal"):
             raise ValueError(f"GroundingCriterion: cls_loss must be 'bce' or 'focal', "
                              f"got {cls_loss!r}")
         self.w_cls, self.w_l1, self.w_iou = w_cls, w_l1, w_iou
         self.lambda_aux, self.w_class = lambda_aux, w_class
+        if giou_yaw not in GIOU_YAW:
+            raise ValueError(f"GroundingCriterion: giou_yaw must be one of {list(GIOU_YAW)}, "
+                             f"got {giou_yaw!r}")
         self.cls_loss, self.focal_alpha, self.focal_gamma = cls_loss, focal_alpha, focal_gamma
+        self.giou_yaw = giou_yaw
         self.giou_enclosing, self.heatmap_weight = giou_enclosing, heatmap_weight
         # the matching cost uses the same weights as the loss (Eq. 24 vs Eq. 25)
         self.matcher = matcher or HungarianMatcher(
@@ -189,7 +218,7 @@ class GroundingCriterion(torch.nn.Module):
         tgt = m.gather(tboxes)                                                 # (K, 7)
         matched = codes[m.li, m.bi, m.qi]                                      # (K, 8)
         l1 = (matched - encode_boxes(tgt)).abs().sum(-1)                       # (K,)
-        giou = giou3d(decode_boxes(matched), tgt, aligned=True,
+        giou = giou3d(giou_boxes(matched, tgt, self.giou_yaw), tgt, aligned=True,
                       enclosing=self.giou_enclosing)                           # (K,)
         return {"l1": self.w_l1 * self._per_layer(m, l1, layers) / num_targets,
                 "giou": self.w_iou * self._per_layer(m, 1.0 - giou, layers) / num_targets}
@@ -243,4 +272,4 @@ def build_criterion(loss, heatmap_weight: float = 1.0) -> GroundingCriterion:
                               lambda_aux=loss.lambda_aux, w_class=loss.w_class,
                               cls_loss=loss.cls_loss, focal_alpha=loss.focal_alpha,
                               focal_gamma=loss.focal_gamma, giou_enclosing=loss.giou_enclosing,
-                              heatmap_weight=heatmap_weight)
+                              heatmap_weight=heatmap_weight, giou_yaw=loss.giou_yaw)

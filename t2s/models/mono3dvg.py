@@ -794,7 +794,7 @@ def mono3dvg_criterion(run_cfg) -> Mono3DVGCriterion:
                              lambda_aux=loss.lambda_aux, w_class=loss.w_class,
                              cls_loss=loss.cls_loss, focal_alpha=loss.focal_alpha,
                              focal_gamma=loss.focal_gamma, giou_enclosing=loss.giou_enclosing,
-                             heatmap_weight=0.0)
+                             heatmap_weight=0.0, giou_yaw=loss.giou_yaw)
 
 
 HEADS.register("mono3dvg")(HeadSpec(model=build_mono3dvg, criterion=mono3dvg_criterion,

@@ -209,7 +209,7 @@ class _Sampler(nn.Module):
 
 
 LRPS_FLAGS = ("no_modulation", "shared_projection", "fixed_temperature",
-              "modulation_after_softmax")
+              "modulation_after_softmax", "routed_init")
 
 
 @SAMPLERS.register("lrps", options=("text_hidden",), flags=LRPS_FLAGS)
@@ -224,18 +224,28 @@ class LRPS(_Sampler):
     O_m = MSDeformAttn(V_m, S_m, A~_m)  Eq. 7
     R_m is the BEV location of the reference point (LiDAR, radar) or its image projection
     (camera); camera outputs of queries that project outside the image are zero.
+
+    Eq. 5 followed literally is inert at the start: the attention logits A_m start at zero
+    (deformable attention's uniform start), so A_m * G_m is zero whatever G_m is, and phi_m,
+    tau_m (and the text through them) get exactly zero gradient until A_m has moved. That is
+    the default. The flag ``routed_init`` (``lrps:routed_init``) starts the bias of A_m's
+    layer at N(0, 0.5^2) instead of zero, so the logits differ across points from the first
+    step and G_m, which scales their contrast, receives a gradient at once.
     """
     text_aware = True
 
     def __init__(self, modalities, dim, heads, points, levels, text_hidden: int = 128,
                  no_modulation=False, shared_projection=False, fixed_temperature=False,
-                 modulation_after_softmax=False):
+                 modulation_after_softmax=False, routed_init=False):
         super().__init__(modalities, dim, heads, points, levels)
         self.modulate = not no_modulation
         self.text_aware = self.modulate
         self.gate_mode = "after" if modulation_after_softmax else "before"
         self.branches = nn.ModuleDict({m: DeformBranch(dim, heads, levels[m], points)
                                        for m in self.modalities})
+        if routed_init:
+            for branch in self.branches.values():
+                nn.init.normal_(branch.weights.bias, std=0.5)             # A_m != 0 at step 0
         if self.modulate:
             def phi():
                 return nn.Sequential(nn.Linear(dim, text_hidden), nn.ReLU(inplace=True),

@@ -219,14 +219,17 @@ def build_decoder(cfg: ModelConfig) -> GroundingDecoder:
         return build_fusion(name, mods, cfg.dim, cfg.num_heads, cfg.ffn_dim, cfg.dropout,
                             **FUSIONS.options_of(name, cfg))
 
+    norm = cfg.modality_norm
     if cfg.layout == "per_layer":
         pre, specs = None, (cfg.sampler, cfg.fusion)
     else:
-        pre = CrossStage(cfg.dim, cfg.dropout, sampler(cfg.sampler), fusion(cfg.fusion))
+        pre = CrossStage(cfg.dim, cfg.dropout, sampler(cfg.sampler), fusion(cfg.fusion),
+                         mods, norm)
         specs = ("lrps:no_modulation", "sum")
     layers = [DecoderLayer(cfg.dim, cfg.num_heads, cfg.ffn_dim, cfg.dropout,
-                           sampler(specs[0]), fusion(specs[1])) for _ in range(cfg.num_layers)]
-    heads = GroundingHeads(cfg.dim, cfg.num_layers, cfg.num_classes)
+                           sampler(specs[0]), fusion(specs[1]), mods, norm)
+              for _ in range(cfg.num_layers)]
+    heads = GroundingHeads(cfg.dim, cfg.num_layers, cfg.num_classes, box_init=cfg.box_init)
     return GroundingDecoder(layers, heads, cfg.dim, cfg.point_range, pre=pre)
 
 
