@@ -22,10 +22,10 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from ..io import make_temp_dir
 from .usage import UsageError
 
 
@@ -103,7 +103,7 @@ def staged_output(out):
     out = Path(out)
     created = _missing_parents(out.parent)
     out.parent.mkdir(parents=True, exist_ok=True)
-    st = Staging(Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-")), out)
+    st = Staging(make_temp_dir(out.parent, prefix=f".{out.name}.tmp-"), out)   # umask modes
     try:
         yield st
     except BaseException:
