@@ -6,6 +6,7 @@ import os
 import stat
 
 from engine_root import make_tiny_root
+from t2s.cli import main as cli_main
 from t2s.config import load_config
 from t2s.engine.infer import evaluate_checkpoint
 from t2s.engine.train import train
@@ -23,6 +24,9 @@ def test_run_and_evaluation_outputs_follow_the_umask(tmp_path):
         train(load_config("tiny", [*over, "train.max_steps=3"]), run, resume=True,
               progress=False)
         evaluate_checkpoint(run, split="val", drop_each=True, max_frames=2, progress=False)
+        # the CLI's evaluate stages its --out in a temporary folder renamed into place
+        assert cli_main(["evaluate", str(run / "checkpoint"), "--out", str(run / "cli_eval"),
+                         "--max-frames", "2"]) in (0, None)
     finally:
         os.umask(saved)
     seen = {"checkpoint", "config.yaml", "log.jsonl", "config_changes.jsonl", "report.json",
@@ -36,3 +40,4 @@ def test_run_and_evaluation_outputs_follow_the_umask(tmp_path):
                 mode = stat.S_IMODE(os.stat(os.path.join(dirpath, f)).st_mode)
                 assert mode == 0o644, (os.path.join(dirpath, f), oct(mode))
     assert seen <= names and any(n.endswith(".npz") for n in names)
+    assert (run / "cli_eval" / "report.json").exists()
