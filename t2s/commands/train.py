@@ -46,7 +46,7 @@ def add_arguments(p):
                    help="write the run into --out even when it is a non-empty folder that is "
                         "not a run folder (its files are left as they are)")
     p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out exactly from its checkpoint (give the same config and overrides, or --config RUN_DIR/config.yaml)")
+                   help="continue the run in --out from its checkpoint (--config RUN_DIR/config.yaml, or the same config and overrides); budget and bookkeeping options may change and are recorded in RUN_DIR/config_changes.jsonl, model and data options may not")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
