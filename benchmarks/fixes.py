@@ -57,6 +57,9 @@ RESULTS = REPO / "benchmarks" / "results" / "fixes.json"
 BEFORE = ["train.loss.giou_yaw=free", "model.box_init=zero", "model.modality_norm=none"]
 ARMS = ("TSFormer@R5", "TSFormer@L+R5", "TSFormer@C+L+R5", "FUTR3D@C+L+R5")
 SIDES = ("before", "after")
+# one more side, TSFormer@R5 only: the fixed model with the baselines' text injection into its
+# sensor maps (model.text_fpn=cross_attention), what the paper's design leaves out
+EXTRA_SIDES = {"text_fpn": ["model.text_fpn=cross_attention"]}
 _lock = threading.Lock()
 
 
@@ -75,7 +78,7 @@ def claims_args(a, side: str):
     """claims.py's arguments for one side of the experiment."""
     argv = ["--root", str(a.root), "--steps", str(a.steps), "--out", str(Path(a.out) / side),
             "--threads", str(a.threads), "--seeds", *map(str, a.seeds)]
-    for o in (BEFORE if side == "before" else []):
+    for o in (BEFORE if side == "before" else EXTRA_SIDES.get(side, [])):
         argv += ["--override", o]
     return claims.parse_args(argv)
 
@@ -100,6 +103,11 @@ def summarise(res: dict, arms, seeds, claims_file: Path | None) -> None:
             gates = [((r.get("gates_by_cue") or {}).get("all")) for r in runs if r]
             if gates and all(gates):
                 e[f"gates_{side}"] = {m: float(np.mean([g[m] for g in gates])) for m in gates[0]}
+        for side in EXTRA_SIDES:
+            runs = [res["runs"].get(f"{arm}/{side}/seed{s}") for s in seeds]
+            if any(runs):
+                e[side] = [r["EAA_mAP"] if r else None for r in runs]
+                e[f"EAA_mAOS_{side}"] = [r["EAA_mAOS"] if r else None for r in runs]
         if first and all(v is None for v in e["before"]):
             src = first["arms"].get(arm if arm in first["arms"] else claims.ALIASES.get(arm, arm))
             if src:
@@ -172,6 +180,11 @@ def markdown(res: dict) -> str:
         lines.append(f"| {arm} | {cell(e['before'])}{mark} | {cell(e['after'])} | "
                      f"{cell(e['EAA_mAOS_after'])} | {car} |")
     for arm, e in res["arms"].items():
+        for side in EXTRA_SIDES:
+            if e.get(side):
+                lines.append(f"\n{arm} with {' '.join(EXTRA_SIDES[side])}: EAA mAP {cell(e[side])}"
+                             f" against after {cell(e['after'])}")
+    for arm, e in res["arms"].items():
         for side in SIDES:
             if e.get(f"gates_{side}"):
                 g = ", ".join(f"{m} {v:.2f}" for m, v in e[f"gates_{side}"].items())
@@ -190,7 +203,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=REPO / "runs" / "fixes")
     p.add_argument("--results", type=Path, default=RESULTS)
     p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
-    p.add_argument("--sides", nargs="+", default=list(SIDES), choices=list(SIDES))
+    p.add_argument("--sides", nargs="+", default=list(SIDES), choices=[*SIDES, *EXTRA_SIDES])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--threads", type=int, default=1)
@@ -217,8 +230,11 @@ def main(argv=None) -> int:
         print(f"error: {a.results} holds another protocol; pass another --results", file=sys.stderr)
         return 2
     res["protocol"] = {**proto, "revisions": sorted(set(res.get("protocol", {}).get("revisions", [])) | {proto["revision"]})}
-    todo = [(arm, side, s) for arm in a.arms for s in a.seeds for side in a.sides
-            if f"{arm}/{side}/seed{s}" not in res.get("runs", {})]
+    # seed-major: every arm gets its first seed before any gets its second (a partial
+    # experiment still has a pair of every arm)
+    todo = [(arm, side, s) for s in a.seeds for arm in a.arms for side in a.sides
+            if f"{arm}/{side}/seed{s}" not in res.get("runs", {})
+            and (side != "text_fpn" or arm == "TSFormer@R5")]
     print(f"{len(todo)} runs to make: " + ", ".join(f"{x[0]} {x[1]} {x[2]}" for x in todo), flush=True)
     with ThreadPoolExecutor(max(1, a.jobs)) as pool:
         for f in [pool.submit(run_one, arm, side, s, a, res, a.results) for arm, side, s in todo]:
