@@ -76,7 +76,7 @@ def run_config(ckpt: Path, overrides):
     the weights are not read."""
     import torch
 
-    from ..config import config_from_dict
+    from ..config import config_from_dict  # lazy: the command modules import on first use
 
     try:
         state = torch.load(ckpt, map_location="cpu", weights_only=True, mmap=True)

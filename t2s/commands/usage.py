@@ -16,7 +16,7 @@ def raise_os_error(e: OSError, what: str = "") -> None:
     """Raise an OSError met while a command writes (a full disk, a folder turned read-only) as
     a UsageError ``[what: ]PATH: reason``; one of the project's own error types that is also
     an OSError (a missing weights file) is raised as it is, for :func:`t2s.cli.main`."""
-    from ..cli import user_error_types
+    from ..cli import user_error_types  # lazy: t2s.cli imports the commands (a cycle)
 
     if isinstance(e, user_error_types()):
         raise e
