@@ -135,10 +135,10 @@ JS_HELPERS = r"""
       return out;
     },
     widgetImages() {
-      const box = this.w.node.querySelector('.widget-interact');
+      const box = this.w.node.querySelector('.t2s-explorer');
       if (!box) { return null; }
-      const imgs = [...box.querySelectorAll('.jp-OutputArea-output img')];
-      const text = [...box.querySelectorAll('.jp-OutputArea-output')]
+      const imgs = [...box.querySelectorAll('img.widget-image')];
+      const text = [...box.querySelectorAll('.widget-html, .widget-label')]
         .map(o => o.textContent.trim()).filter(t => t).join(' | ');
       return {text, imgs: imgs.map(im => ({src: im.src, complete: im.complete,
                                            w: im.naturalWidth, h: im.naturalHeight}))};
@@ -337,7 +337,7 @@ def _plan(box, n: int) -> list[tuple[str, int | str]]:
 
 def explorer_changes(page, n: int, out: Path, timeout: float) -> list[dict]:
     """Change the explorer's widgets ``n`` times; each redraw checked, its images saved."""
-    box = page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .widget-interact").first
+    box = page.locator(".jp-NotebookPanel:not(.lm-mod-hidden) .t2s-explorer").first
     box.scroll_into_view_if_needed()
     plan, selects = _plan(box, n)
     prompt = box.locator("input[type=text]").first
@@ -382,7 +382,7 @@ def explorer_changes(page, n: int, out: Path, timeout: float) -> list[dict]:
         rec["changed"] = before is None or [i["src"] for i in before["imgs"]] != [
             i["src"] for i in now["imgs"]]
         imgs = []
-        locs = box.locator(".jp-OutputArea-output img")
+        locs = box.locator("img.widget-image")
         for i, meta in enumerate(now["imgs"]):
             info = {"natural": [meta["w"], meta["h"]]}
             if meta["src"].startswith("data:image/png;base64,"):
