@@ -109,9 +109,11 @@ def footprint_error(pred, gt) -> tuple[np.ndarray, np.ndarray]:
 
 
 def match_boxes(pred, gt, max_dist: float = MATCH_DIST, pred_labels=None,
-                gt_labels=None) -> list[tuple[int, int]]:
-    """Greedy one-to-one matching by BEV centre distance, nearest pair first, at most
-    ``max_dist`` m, only within a class when labels are given -> [(pred index, gt index)]."""
+                gt_labels=None, scores=None) -> list[tuple[int, int]]:
+    """Greedy one-to-one matching by BEV centre distance, at most ``max_dist`` m, only within
+    a class when labels are given -> [(pred index, gt index)]: with ``scores`` the
+    predictions in descending score each take the nearest free ground truth (as the
+    evaluation's matching takes the best-scored box), else the nearest pair first."""
     pred, gt = np.asarray(pred, np.float64).reshape(-1, 7), np.asarray(gt, np.float64).reshape(-1, 7)
     if not len(pred) or not len(gt):
         return []
@@ -120,6 +122,14 @@ def match_boxes(pred, gt, max_dist: float = MATCH_DIST, pred_labels=None,
         same = np.asarray(pred_labels, str)[:, None] == np.asarray(gt_labels, str)[None, :]
         d = np.where(same, d, np.inf)
     pairs, used_p, used_g = [], set(), set()
+    if scores is not None:
+        for i in np.argsort(-np.asarray(scores, np.float64).reshape(-1), kind="stable"):
+            free = [j for j in np.argsort(d[i], kind="stable") if j not in used_g
+                    and d[i, j] <= max_dist]
+            if free:
+                pairs.append((int(i), int(free[0])))
+                used_g.add(free[0])
+        return pairs
     for k in np.argsort(d, axis=None, kind="stable"):
         i, j = np.unravel_index(k, d.shape)
         if d[i, j] > max_dist:
@@ -132,22 +142,39 @@ def match_boxes(pred, gt, max_dist: float = MATCH_DIST, pred_labels=None,
     return pairs
 
 
-def matched_summary(records) -> dict:
-    """``{"all" | class: {"n", "gt", yaw_summary..., "dl_median", "dw_median", "l_median",
-    "w_median", "l_gt_median", "w_gt_median"}}`` of predict()'s records (see module doc)."""
-    rows = {}
+def matched_pairs(records) -> list:
+    """The matched boxes of predict()'s records (:func:`match_boxes` with the scores), one
+    ``{"frame", "class", "score", "gt", "pred"}`` a match (boxes as lists), and the ground
+    truth left unmatched with ``"pred": None``."""
+    out = []
     for rec in records:
         frame = rec["frame"]
         gt = np.asarray(frame.boxes, np.float64).reshape(-1, 7)
         gcls = np.asarray(frame.classes, str).reshape(-1)
-        pairs = match_boxes(rec["boxes"], gt, pred_labels=rec["labels"], gt_labels=gcls)
-        for c in gcls:
-            for key in ("all", str(c)):
-                rows.setdefault(key, {"pred": [], "gt": [], "n_gt": 0})["n_gt"] += 1
-        for i, j in pairs:
-            for key in ("all", str(gcls[j])):
-                rows[key]["pred"].append(rec["boxes"][i])
-                rows[key]["gt"].append(gt[j])
+        scores = rec.get("scores")
+        pairs = dict((j, i) for i, j in match_boxes(rec["boxes"], gt, pred_labels=rec["labels"],
+                                                     gt_labels=gcls, scores=scores))
+        for j in range(len(gt)):
+            i = pairs.get(j)
+            out.append({"frame": str(getattr(frame, "frame_id", "")), "class": str(gcls[j]),
+                        "score": None if i is None or scores is None else float(scores[i]),
+                        "gt": [float(v) for v in gt[j]],
+                        "pred": None if i is None else [float(v) for v in rec["boxes"][i]]})
+    return out
+
+
+def matched_summary(records=None, pairs=None) -> dict:
+    """``{"all" | class: {"n", "gt", yaw_summary..., "dl_median", "dw_median", "l_median",
+    "w_median", "l_gt_median", "w_gt_median"}}`` of predict()'s records or of their
+    :func:`matched_pairs` (see the module docstring)."""
+    rows = {}
+    for p in pairs if pairs is not None else matched_pairs(records):
+        for key in ("all", p["class"]):
+            row = rows.setdefault(key, {"pred": [], "gt": [], "n_gt": 0})
+            row["n_gt"] += 1
+            if p["pred"] is not None:
+                row["pred"].append(p["pred"])
+                row["gt"].append(p["gt"])
     out = {}
     for key, r in rows.items():
         p, g = np.asarray(r["pred"]).reshape(-1, 7), np.asarray(r["gt"]).reshape(-1, 7)
@@ -428,8 +455,6 @@ def run_system(name: str, args, root: Path, progress: bool = True) -> dict:
     import torch
 
     from t2s.config import load_config
-    from t2s.data.dataset import build_dataset
-    from t2s.engine.infer import predict, score_records
     from t2s.engine.train import StopSignals, Trainer
 
     preset, overrides = run_overrides(name, args, root)
@@ -464,21 +489,46 @@ def run_system(name: str, args, root: Path, progress: bool = True) -> dict:
     train_s = time.time() - t0
     model = trainer.eval_model
     if model is not trainer.model:          # train.ema_decay: the average is evaluated
+        train_probes = probe.data
         probe.close()
         probe = Probe(model)
+        probe.data = train_probes
+    t1 = time.time()
+    evaluation = evaluate(model, cfg, probe, str(trainer.dist.device))
+    eval_s = time.time() - t1
+    probe.close()
+    return {
+        **evaluation, "zero_grad": state.get("zero_grad"), "losses_end": end.get("losses"),
+        "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
+        "wall_s": {"train": round(train_s, 1), "evaluate": round(eval_s, 1)},
+        "config": {"preset": preset, "overrides": [o for o in overrides
+                                                   if not o.startswith("data.root=")]},
+        "cpu": claims.cpu_name(), "torch_threads": torch.get_num_threads(),
+    }
+
+
+def evaluate(model, cfg, probe: "Probe", device: str = "cpu") -> dict:
+    """The model on the 8 frames (split ``health8`` of ``cfg.data.root``) with the probe's
+    ``eval`` phase -> the record's numbers (with the probe's training phases so far)."""
+    import torch
+
+    from t2s.data.dataset import build_dataset
+    from t2s.engine.infer import predict, score_records
+
     ds = build_dataset(cfg, SPLIT, train=False)
     probe.phase = "eval"
-    t1 = time.time()
-    with torch.no_grad():
-        recs = predict(model, ds, cfg, device=str(trainer.dist.device))
-    probe.phase = None
+    probe.data.pop("eval", None)
+    try:
+        with torch.no_grad():
+            recs = predict(model, ds, cfg, device=device)
+    finally:
+        probe.phase = None
     scores = score_records(recs)
-    eval_s = time.time() - t1
     probes = probe.summary()
-    probe.close()
     eaa = eaa_summary(scores["EAA"])
     v, reasons = verdict(eaa)
     kind = "fusion" if probe.stages else "maps"
+    pairs = matched_pairs(recs)
     magnitude = {"of": "sampled features entering the decoder fusion" if probe.stages
                  else probe.maps_of,
                  "steps": {ph: _stage_mean(d.get(kind)) for ph, d in probes.items()
@@ -491,17 +541,39 @@ def run_system(name: str, args, root: Path, progress: bool = True) -> dict:
         "verdict": v, "reasons": reasons, "fit": eaa["fit"], "orientation": eaa["orientation"],
         "EAA": eaa["classes"], "EAA_mAP": scores["EAA"]["mAP_3d_R11"],
         "EAA_mAOS": scores["EAA"]["mAOS_R11"], "max_mAP": scores["EAA"]["max_mAP_3d_R11"],
-        "grounding": scores["grounding"], "matched": matched_summary(recs),
+        "grounding": scores["grounding"], "matched": matched_summary(pairs=pairs),
+        "matched_pairs": pairs,
         "magnitude": magnitude, "gates": gates, "gates_at_steps":
             {ph: d["gates"] for ph, d in probes.items() if d.get("gates") and ph != "eval"},
-        "zero_grad": state.get("zero_grad"), "losses_end": end.get("losses"),
-        "steps": end.get("step"), "train_time_s": end.get("train_time_s"),
-        "wall_s": {"train": round(train_s, 1), "evaluate": round(eval_s, 1)},
         "predictions": int(sum(len(r["boxes"]) for r in recs)),
-        "config": {"preset": preset, "overrides": [o for o in overrides
-                                                   if not o.startswith("data.root=")]},
-        "cpu": claims.cpu_name(), "torch_threads": torch.get_num_threads(),
     }
+
+
+def rescore(results_path: Path, out: Path, names=None) -> list:
+    """Evaluate the stored systems again from their run folders' checkpoints (the metrics
+    of this file's code; training and its probes as recorded) -> the names rescored."""
+    from t2s.engine.infer import load_for_eval
+
+    done = []
+    for name in list(load_results(results_path)["systems"]):
+        ckpt = out / slug(name) / "checkpoint"
+        if (names and name not in names) or not ckpt.exists():
+            continue
+        model, cfg, _ = load_for_eval(ckpt)
+        probe = Probe(model)
+        evaluation = evaluate(model, cfg, probe)
+        probe.close()
+        results = load_results(results_path)
+        rec = results["systems"][name]
+        mag = evaluation.pop("magnitude")
+        for key in ("steps", "sampled", "per_stage"):
+            if (mag.get(key) or {}).get("eval") is not None:
+                rec.setdefault("magnitude", {}).setdefault(key, {})["eval"] = mag[key]["eval"]
+        evaluation.pop("gates_at_steps")
+        rec.update(evaluation)
+        atomic_write_json(results_path, _jsonable(results))
+        done.append(name)
+    return done
 
 
 def _stage_mean(table):
@@ -603,6 +675,9 @@ def main(argv=None) -> int:
                    help="a config override for every system (repeatable)")
     p.add_argument("--force", action="store_true", help="train systems already in the file")
     p.add_argument("--report", action="store_true", help="print the table of --results")
+    p.add_argument("--rescore", action="store_true",
+                   help="evaluate the systems of --results again from their checkpoints in "
+                        "--out (no training; with --systems only those), print the table")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     results_path = Path(args.results)
@@ -615,6 +690,11 @@ def main(argv=None) -> int:
 
     import torch
     torch.set_num_threads(1)
+    if args.rescore:
+        for name in rescore(results_path, Path(args.out), args.systems):
+            print(f"{name}: rescored", flush=True)
+        print(table_markdown(load_results(results_path)))
+        return 0
     names = list(args.systems or SYSTEMS)
     if args.before:
         names = [x for n in names for x in ([n] if n.endswith("/before") else [n, n + "/before"])]

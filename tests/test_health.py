@@ -54,12 +54,26 @@ def test_match_boxes_nearest_first_one_to_one_within_class_and_distance():
     assert health.match_boxes([], gt) == [] and health.match_boxes(pred, []) == []
 
 
+def test_match_boxes_by_score_takes_the_best_scored_box_first():
+    """A low-scored duplicate nearer to the truth does not take the match from the box the
+    evaluation counts."""
+    gt = [_box(0, 0)]
+    pred = [_box(0.1, 0, yaw=math.pi), _box(0.5, 0)]
+    assert health.match_boxes(pred, gt) == [(0, 0)]
+    assert health.match_boxes(pred, gt, scores=[0.2, 0.9]) == [(1, 0)]
+    assert health.match_boxes(pred, gt, scores=[0.2, 0.9], max_dist=0.3) == [(0, 0)]
+
+
 def test_matched_summary_per_class_and_over_all():
     frame = SimpleNamespace(boxes=np.array([_box(0, 0, yaw=0.1), _box(10, 5, 0.7, 0.7, 1.0)]),
                             classes=np.array(["Car", "Pedestrian"]))
     rec = {"frame": frame, "boxes": np.array([_box(0.3, 0, l=2.0, w=4.0, yaw=0.1 + math.pi)]),
            "labels": np.array(["Car"]), "scores": np.array([0.9])}
+    pairs = health.matched_pairs([rec])
+    assert [p["pred"] is None for p in pairs] == [False, True]
+    assert pairs[0]["class"] == "Car" and pairs[0]["score"] == pytest.approx(0.9)
     s = health.matched_summary([rec])
+    assert s == health.matched_summary(pairs=pairs)
     assert list(s) == ["all", "Car", "Pedestrian"]
     assert s["Car"]["n"] == 1 and s["Car"]["gt"] == 1 and s["Pedestrian"]["n"] == 0
     assert s["Car"]["yaw_median_deg"] == pytest.approx(180.0)
@@ -148,7 +162,8 @@ def test_end_to_end_writes_the_table_and_resumes(synth_root, tmp_path, capsys):
     data = json.loads(results.read_text())
     rec = data["systems"]["TSFormer@R5"]
     for key in ("protocol", "verdict", "reasons", "fit", "orientation", "EAA", "matched",
-                "magnitude", "gates", "zero_grad", "steps", "config", "losses_end"):
+                "matched_pairs", "magnitude", "gates", "zero_grad", "steps", "config",
+                "losses_end"):
         assert key in rec, key
     assert rec["steps"] == 12 and rec["verdict"] in ("pass", "fail")
     assert rec["protocol"]["train_ids"] == (synth_root / "lidar" / "ImageSets"
@@ -173,3 +188,10 @@ def test_end_to_end_writes_the_table_and_resumes(synth_root, tmp_path, capsys):
     assert not (tmp_path / "runs").exists()
     assert health.main(["--report", "--results", str(results)]) == 0
     assert "| TSFormer@R5 | 12 |" in capsys.readouterr().out
+
+    # --rescore evaluates the stored checkpoint again: the same numbers, training untouched
+    assert health.main(["--rescore", "--out", str(tmp_path / "runs_first"), "--results",
+                        str(results)]) == 0
+    again = json.loads(results.read_text())["systems"]["TSFormer@R5"]
+    assert again["EAA"] == rec["EAA"] and again["matched"] == rec["matched"]
+    assert again["zero_grad"] == rec["zero_grad"] and again["magnitude"] == rec["magnitude"]
