@@ -630,6 +630,10 @@ def table_markdown(results: dict) -> str:
         zg = r.get("zero_grad") or {}
         mag_cell = (f"{_mods(first, '{:.1f}')} → {_mods(last, '{:.1f}')}"
                     + (f" (step {tag})" if tag not in ("200", "") else "")) if first else "n/a"
+        sampled = (r.get("magnitude") or {}).get("sampled") or {}
+        if sampled.get("0") is not None and sampled.get("0") != first:
+            mag_cell += (f" (sampled, before LN_m: {_mods(sampled['0'], '{:.1f}')} → "
+                         f"{_mods(sampled.get(tag), '{:.1f}')})")
         if (r.get("magnitude") or {}).get("of", "").startswith(("BEV", "sensor", "encoder")):
             mag_cell += " (maps)"
         verdict_cell = r.get("verdict", "?") + (f": {'; '.join(r['reasons'])}"
