@@ -31,3 +31,12 @@ def local_command(line: str) -> list:
     words = shlex.split(line)
     assert words[:3] == ["python", "-m", "t2s"], line
     return [sys.executable] + words[1:]
+
+
+def one_error_line(capsys) -> str:
+    """The one ``error: ...`` line a refused command printed on stderr (no traceback)."""
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.err
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), cap.err
+    return lines[0]

@@ -12,18 +12,10 @@ import pytest
 import torch
 
 from engine_root import make_tiny_root
-from subproc import ENV, REPO
+from subproc import ENV, REPO, one_error_line
 from t2s.cli import main
 
 torch.set_num_threads(1)
-
-
-def _one_error_line(capsys) -> str:
-    cap = capsys.readouterr()
-    assert "Traceback" not in cap.err
-    lines = cap.err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), cap.err
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +47,7 @@ def run_dir(root, tmp_path_factory):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
 def test_device_cuda_without_cuda_is_one_line(run_dir, capsys):
     assert main(["evaluate", str(run_dir), "--device", "cuda"]) == 2
-    line = _one_error_line(capsys)
+    line = one_error_line(capsys)
     assert line.startswith("error: --device cuda: this torch") and "--device cpu" in line
     assert not (run_dir / "eval").exists()
 
@@ -63,25 +55,25 @@ def test_device_cuda_without_cuda_is_one_line(run_dir, capsys):
 def test_unknown_device_is_one_line(run_dir, capsys):
     assert main(["evaluate", str(run_dir), "--device", "gpu0"]) == 2
     assert "error: --device 'gpu0': not a device; use cpu, cuda or cuda:N" == \
-        _one_error_line(capsys)
+        one_error_line(capsys)
 
 
 def test_dropping_every_sensor_is_one_line(root, run_dir, tmp_path, capsys):
     assert main(["evaluate", str(run_dir), "--drop", "camera", "--drop", "lidar",
                  "--drop", "radar"]) == 2
-    assert _one_error_line(capsys) == (
+    assert one_error_line(capsys) == (
         "error: --drop camera --drop lidar --drop radar: removes every sensor of the model "
         "(model.sensors=C+L+R5); keep at least one")
     lidar_only = _run(root, tmp_path / "l", sensors="L")
     assert main(["evaluate", str(lidar_only), "--drop", "lidar"]) == 2
-    assert "(model.sensors=L)" in _one_error_line(capsys)
+    assert "(model.sensors=L)" in one_error_line(capsys)
     assert not (run_dir / "eval").exists() and not (lidar_only / "eval").exists()
 
 
 @pytest.mark.parametrize("n", ["-1", "0"])
 def test_max_frames_below_one_is_one_line(run_dir, n, capsys):
     assert main(["evaluate", str(run_dir), "--max-frames", n]) == 2
-    assert _one_error_line(capsys) == (f"error: --max-frames must be at least 1, got {n} "
+    assert one_error_line(capsys) == (f"error: --max-frames must be at least 1, got {n} "
                                        f"(leave it out to evaluate every frame)")
 
 

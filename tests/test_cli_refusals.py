@@ -19,18 +19,10 @@ import torch
 
 import vod_tmp
 from engine_root import make_tiny_root
-from subproc import ENV, REPO
+from subproc import ENV, REPO, one_error_line
 from t2s.cli import main
 
 torch.set_num_threads(1)
-
-
-def _one_error_line(capsys) -> str:
-    cap = capsys.readouterr()
-    assert "Traceback" not in cap.err
-    lines = cap.err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), cap.err
-    return lines[0]
 
 
 def _tree(folder: Path) -> dict:
@@ -83,7 +75,7 @@ def test_an_output_under_a_regular_file_is_one_line(cmd, root, run_dir, tmp_path
     before = _tree(tmp_path)
     argv = _commands(root, run_dir, tmp_path / "afile" / "out")[cmd]
     assert main(argv) == 2
-    line = _one_error_line(capsys)
+    line = one_error_line(capsys)
     assert f"{tmp_path}/afile is a file, not a folder" in line, line
     assert _tree(tmp_path) == before
 
@@ -98,7 +90,7 @@ def test_a_read_only_folder_is_refused_before_any_work(cmd, root, run_dir, tmp_p
                         else real(p, mode, **k))
     argv = _commands(root, run_dir, ro / "out")[cmd]
     assert main(argv) == 2
-    line = _one_error_line(capsys)
+    line = one_error_line(capsys)
     assert f"cannot write into {ro} (permission denied or a read-only file system)" in line, line
     assert _tree(tmp_path) == {"ro": None}
 
@@ -110,7 +102,7 @@ def test_a_real_read_only_folder(root, tmp_path, capsys):
     ro.chmod(0o555)
     try:
         assert main(["info", str(root), "--json", str(ro / "x.json")]) == 2
-        assert "cannot write into" in _one_error_line(capsys)
+        assert "cannot write into" in one_error_line(capsys)
     finally:
         ro.chmod(0o755)
 
@@ -139,7 +131,7 @@ def test_a_write_that_fails_midway_is_one_line_and_leaves_nothing(cmd, root, run
         monkeypatch.setattr(info, "atomic_write_json", lambda path, obj: denied(path))
     out = tmp_path / "new"
     assert main(_commands(root, run_dir, out)[cmd]) == 2
-    line = _one_error_line(capsys)
+    line = one_error_line(capsys)
     assert "Permission denied" in line and str(out) in line, line
     assert not out.exists()
 
@@ -163,7 +155,7 @@ def test_train_refuses_a_folder_that_is_not_a_run_and_resumes_a_run(root, tmp_pa
     base = ["train", "--config", "tiny", f"data.root={root}", "train.eval_at_end=false",
             "--no-progress"]
     assert main(base + ["train.max_steps=1", "--out", str(foreign)]) == 2
-    line = _one_error_line(capsys)
+    line = one_error_line(capsys)
     assert f"--out {foreign}: folder is not empty and is not a run folder" in line
     assert ("give a new or empty folder, a run folder to continue it with --resume, or "
             "--exist-ok to add the run to it") in line
@@ -182,7 +174,7 @@ def test_train_refuses_a_folder_that_is_not_a_run_and_resumes_a_run(root, tmp_pa
     capsys.readouterr()
     # without --resume the run folder is not taken over either (the engine's own refusal)
     assert main(base + ["train.max_steps=2", "--out", str(run)]) == 2
-    assert "pass --resume" in _one_error_line(capsys)
+    assert "pass --resume" in one_error_line(capsys)
 
 
 def test_synth_refuses_a_foreign_folder_and_resumes_its_own_root(tmp_path, capsys):
@@ -191,13 +183,13 @@ def test_synth_refuses_a_foreign_folder_and_resumes_its_own_root(tmp_path, capsy
     foreign = vod_tmp.write_root(tmp_path / "vod")          # a data root not written by synth
     before = _tree(foreign)
     assert main(["synth", str(foreign), *args]) == 2
-    line = _one_error_line(capsys)
+    line = one_error_line(capsys)
     assert f"OUT {foreign}: folder is not empty and is not a root written by `t2s synth` " \
            f"(no synth.json); write into a new or empty folder" in line
     assert _tree(foreign) == before
     (foreign / "synth.json").write_text(json.dumps({"image_scale": 0.5}))   # hand-made
     assert main(["synth", str(foreign), *args]) == 2
-    assert "its synth.json is not the generator's" in _one_error_line(capsys)
+    assert "its synth.json is not the generator's" in one_error_line(capsys)
     # an empty folder is written; a rerun finds its root complete
     out = tmp_path / "empty"
     out.mkdir()
