@@ -83,6 +83,18 @@ SYSTEMS = ["TSFormer@R5", "TSFormer@R5/before", "FUTR3D@C+R5", "CenterPoint@R5",
            *[n for n in claims.MAIN_NAMES if n not in ("TSFormer@R5", "FUTR3D@C+R5",
                                                        "CenterPoint@R5")]]
 DEFAULT_RESULTS = REPO / "benchmarks" / "results" / "health.json"
+DEFAULT_STEPS = 500
+
+
+def record_key(name: str, steps: int) -> str:
+    """A system's row in the results file: its name at ``DEFAULT_STEPS``, else with the
+    steps (``TSFormer@R5 (1500 steps)``), so a longer check sits beside the default one."""
+    return name if steps == DEFAULT_STEPS else f"{name} ({steps} steps)"
+
+
+def system_of(key: str) -> str:
+    """The system name of a results-file row (:func:`record_key`'s inverse)."""
+    return re.sub(r" \(\d+ steps\)$", "", key)
 
 
 # -- the metrics (numpy, on LiDAR boxes [x y z l w h yaw]) --------------------------------------
@@ -459,7 +471,7 @@ def run_system(name: str, args, root: Path, progress: bool = True) -> dict:
 
     preset, overrides = run_overrides(name, args, root)
     cfg = load_config(preset, overrides)
-    out_dir = Path(args.out) / slug(name)
+    out_dir = Path(args.out) / slug(record_key(name, args.steps))
     if out_dir.exists():
         shutil.rmtree(out_dir)
     probe_steps = probe_steps_of(args.steps)
@@ -557,7 +569,7 @@ def rescore(results_path: Path, out: Path, names=None) -> list:
     done = []
     for name in list(load_results(results_path)["systems"]):
         ckpt = out / slug(name) / "checkpoint"
-        if (names and name not in names) or not ckpt.exists():
+        if (names and name not in names and system_of(name) not in names) or not ckpt.exists():
             continue
         model, cfg, _ = load_for_eval(ckpt)
         probe = Probe(model)
@@ -617,7 +629,11 @@ def table_markdown(results: dict) -> str:
             "yaw err. median (°) | 180° off | 90° off | \\|Δl\\| / \\|Δw\\| (m) | "
             "mean \\|O_m\\| step 0 → 200 | gates (last layer) | zero grad at step 0 | verdict |")
     rows = [head, "|" + "---|" * head.count(" | ") + "---|"]
-    for name, r in results.get("systems", {}).items():
+    order = {n: i for i, n in enumerate(SYSTEMS)}
+    systems = sorted(results.get("systems", {}).items(),
+                     key=lambda kv: (order.get(system_of(kv[0]), len(order)),
+                                     kv[1].get("steps") or 0))
+    for name, r in systems:
         car = (r.get("EAA") or {}).get("Car") or {}
         m = (r.get("matched") or {}).get("all") or {}
         mag = (r.get("magnitude") or {}).get("steps") or {}
@@ -662,7 +678,9 @@ def main(argv=None) -> int:
                         f"is NAME with the fixes undone ({' '.join(BEFORE)})")
     p.add_argument("--before", action="store_true",
                    help="also run NAME/before for every selected system")
-    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                   help=f"training steps (default {DEFAULT_STEPS}; other values are rows of "
+                        f"their own, 'NAME (N steps)')")
     p.add_argument("--warmup-steps", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--preset", default="lite",
@@ -716,23 +734,24 @@ def main(argv=None) -> int:
     bar = tqdm(names, desc="health", unit="system", disable=args.no_progress,
                dynamic_ncols=True)
     for name in bar:
-        bar.set_postfix_str(name)
-        old = results["systems"].get(name)
+        key = record_key(name, args.steps)
+        bar.set_postfix_str(key)
+        old = results["systems"].get(key)
         if old is not None and old.get("protocol") == proto and not args.force:
-            tqdm.write(f"{name}: in {results_path.name} with this protocol, skipped")
+            tqdm.write(f"{key}: in {results_path.name} with this protocol, skipped")
             continue
         rec = run_system(name, args, root, progress=not args.no_progress)
         rec = {"protocol": proto, **rec}
         results = load_results(results_path)            # another command may have written
-        results["systems"][name] = rec
-        results["protocol"] = {k: proto[k] for k in ("steps", "frames", "root", "train_ids")}
+        results["systems"][key] = rec
+        results["protocol"] = {k: proto[k] for k in ("frames", "root", "train_ids")}
         results["criteria"] = {"fit_min": FIT_MIN, "orientation_min": ORIENT_MIN,
                                "match_dist_m": MATCH_DIST, "classes": list(EVAL_CLASSES),
                                "before": list(BEFORE)}
         results["machine"] = machine()
         results_path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(results_path, _jsonable(results))
-        tqdm.write(f"{name}: {rec['verdict']}" + (f" ({'; '.join(rec['reasons'])})"
+        tqdm.write(f"{key}: {rec['verdict']}" + (f" ({'; '.join(rec['reasons'])})"
                                                   if rec["reasons"] else "")
                    + f", fit {_f(rec['fit'])}, AOS/2D {_f(rec['orientation'])}, "
                      f"{rec['wall_s']['train']:.0f} s")

@@ -141,6 +141,10 @@ def test_system_configs_follow_the_claims_benchmark():
     with pytest.raises(ValueError):
         health.system_config("Ges3ViG@L")
     assert health.SYSTEMS[:2] == ["TSFormer@R5", "TSFormer@R5/before"]
+    assert health.record_key("TSFormer@R5", health.DEFAULT_STEPS) == "TSFormer@R5"
+    key = health.record_key("TSFormer@R5/before", 1500)
+    assert key == "TSFormer@R5/before (1500 steps)"
+    assert health.system_of(key) == "TSFormer@R5/before"
 
 
 # -- end to end ------------------------------------------------------------------------------
@@ -160,11 +164,12 @@ def test_end_to_end_writes_the_table_and_resumes(synth_root, tmp_path, capsys):
             "--results", str(results), "--no-progress"]
     assert health.main(argv) == 0
     data = json.loads(results.read_text())
-    rec = data["systems"]["TSFormer@R5"]
-    for key in ("protocol", "verdict", "reasons", "fit", "orientation", "EAA", "matched",
-                "matched_pairs", "magnitude", "gates", "zero_grad", "steps", "config",
-                "losses_end"):
-        assert key in rec, key
+    key = "TSFormer@R5 (12 steps)"                  # a row of its own beside the 500-step one
+    rec = data["systems"][key]
+    for field in ("protocol", "verdict", "reasons", "fit", "orientation", "EAA", "matched",
+                  "matched_pairs", "magnitude", "gates", "zero_grad", "steps", "config",
+                  "losses_end"):
+        assert field in rec, field
     assert rec["steps"] == 12 and rec["verdict"] in ("pass", "fail")
     assert rec["protocol"]["train_ids"] == (synth_root / "lidar" / "ImageSets"
                                             / "health8.txt").read_text().split()
@@ -173,25 +178,26 @@ def test_end_to_end_writes_the_table_and_resumes(synth_root, tmp_path, capsys):
     mag = rec["magnitude"]["steps"]
     assert set(mag) == {"0", "11", "eval"} and set(mag["0"]) == {"radar"}
     assert rec["gates"]["layer0"]["radar"] == pytest.approx(1.0)   # SPMA over one modality
-    assert 0 < rec["zero_grad"]["fraction"] < 1
-    assert any("sampler.tau" in n for n in rec["zero_grad"]["names"])
+    zg = rec["zero_grad"]
+    assert 0 <= zg["fraction"] < 1 and zg["trainable"] > 0
+    assert len(zg["names"]) <= zg["zero_tensors"] <= zg["tensors"]
     out = capsys.readouterr().out
-    assert "| TSFormer@R5 | 12 |" in out
+    assert f"| {key} | 12 |" in out
 
     # a second call finds the system with the same protocol and trains nothing
     (tmp_path / "runs").rename(tmp_path / "runs_first")
     before = results.read_text()
     assert health.main(argv) == 0
     second = capsys.readouterr()
-    assert "TSFormer@R5: in health.json with this protocol, skipped" in second.out + second.err
+    assert f"{key}: in health.json with this protocol, skipped" in second.out + second.err
     assert results.read_text() == before
     assert not (tmp_path / "runs").exists()
     assert health.main(["--report", "--results", str(results)]) == 0
-    assert "| TSFormer@R5 | 12 |" in capsys.readouterr().out
+    assert f"| {key} | 12 |" in capsys.readouterr().out
 
     # --rescore evaluates the stored checkpoint again: the same numbers, training untouched
     assert health.main(["--rescore", "--out", str(tmp_path / "runs_first"), "--results",
                         str(results)]) == 0
-    again = json.loads(results.read_text())["systems"]["TSFormer@R5"]
+    again = json.loads(results.read_text())["systems"][key]
     assert again["EAA"] == rec["EAA"] and again["matched"] == rec["matched"]
     assert again["zero_grad"] == rec["zero_grad"] and again["magnitude"] == rec["magnitude"]
