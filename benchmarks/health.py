@@ -38,10 +38,23 @@ zero, no per-modality normalisation before the fusion):
 
 ``benchmarks/results/health.json`` is written atomically after every system; a system already
 there with the same protocol is skipped (``--force`` trains it again), so an interrupted run
-resumes.  The table is printed at the end; ``--report`` prints it from the file.
+resumes.  A run at other than ``DEFAULT_STEPS`` steps is a row of its own (``NAME (N
+steps)``).  The table is printed at the end; ``--report`` prints it from the file;
+``--rescore`` evaluates the stored systems again from the checkpoints of their run folders
+(``--out``), for a change of the metrics without training again.  The file holds::
+
+    {"protocol": {"frames": 8, "root", "train_ids"}, "criteria": {...}, "machine": {...},
+     "systems": {"TSFormer@R5": {"protocol": {...}, "verdict", "reasons", "fit",
+                 "orientation", "EAA": {class: {"AP", "cap", "2D_AP", "AOS", "num_gt", "fit",
+                 "orientation", ...}}, "matched": {"all" | class: {...}}, "matched_pairs",
+                 "magnitude": {"of", "steps": {step | "eval": {modality: mean |O_m|}},
+                 "sampled", "per_stage"}, "gates": {layer: {modality: g}} | None,
+                 "gates_at_steps", "zero_grad": {"fraction", "names", ...}, "losses_end",
+                 "steps", "train_time_s", "config": {"preset", "overrides"}, ...}, ...}}
 
     .venv/bin/python benchmarks/health.py                                  # every system, 500 steps
     .venv/bin/python benchmarks/health.py --systems TSFormer@R5 TSFormer@R5/before
+    .venv/bin/python benchmarks/health.py --systems TSFormer@R5 --before --steps 1500
     .venv/bin/python benchmarks/health.py --report
 
 The check at test size (tests/test_health.py): ``--preset tiny --steps 30 --root <8-frame root>``.
@@ -684,7 +697,8 @@ def main(argv=None) -> int:
     p.add_argument("--warmup-steps", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--preset", default="lite",
-                   help="the TSFormer and FUTR3D systems' preset (the baselines keep theirs)")
+                   help="the preset of the systems without a config file of their own in "
+                        "benchmarks/claims.py ARM_PRESETS (TSFormer, FUTR3D@C+L+R5)")
     p.add_argument("--root", default=None, help="an existing root (else a fresh synthetic one)")
     p.add_argument("--synth-frames", type=int, default=16)
     p.add_argument("--frames-per-scene", type=int, default=2)
