@@ -34,7 +34,12 @@ zero, no per-modality normalisation before the fusion):
    * ``zero_grad``: of the trainable parameters, the share (by elements) whose gradient at
      step 0 is exactly zero or absent, with the tensors concerned;
    * ``verdict``: ``fail`` when the system cannot fit the 8 frames (fit < ``FIT_MIN``) or fits
-     them with the wrong yaw (orientation < ``ORIENT_MIN``), else ``pass``.
+     them with the wrong yaw: AOS / 2D AP < ``ORIENT_MIN``, or the matched boxes' mean
+     orientation similarity (1 + cos(yaw error)) / 2 (AOS's term, over every matched box
+     alike) < ``ORIENT_MIN``; else ``pass``.  Both, because on 8 frames the AOS / 2D AP
+     ratio (R11) weighs a box by its rank: with 3 boxes of a class only the best-scored
+     counts, and a model that gives a reversed car a slightly lower score keeps 0.9 or more
+     with a fifth of its cars 180 degrees off.
 
 ``benchmarks/results/health.json`` is written atomically after every system; a system already
 there with the same protocol is skipped (``--force`` trains it again), so an interrupted run
@@ -87,7 +92,8 @@ N_FRAMES = 8
 PROBE_STEPS = (0, 50, 100, 200)
 MATCH_DIST = 2.0            # m, BEV centre distance of a match
 FIT_MIN = 0.5               # sum AP / sum cap below this: cannot fit the 8 frames
-ORIENT_MIN = 0.9            # sum AOS / sum 2D AP below this: the wrong yaw
+ORIENT_MIN = 0.9            # sum AOS / sum 2D AP, or the matched boxes' orientation
+#                             similarity, below this: the wrong yaw
 EVAL_CLASSES = ("Car", "Pedestrian", "Cyclist")
 # the TSFormer fixes undone: the old model (t2s.config.LEGACY_DEFAULTS)
 BEFORE = ("model.box_init=zero", "model.modality_norm=none", "train.loss.giou_yaw=free")
@@ -125,6 +131,13 @@ def yaw_summary(err) -> dict:
         return {"yaw_median_deg": None, "yaw_180_frac": None, "yaw_90_frac": None}
     return {"yaw_median_deg": float(np.median(deg)), "yaw_180_frac": float(np.mean(deg > 150)),
             "yaw_90_frac": float(np.mean((deg >= 60) & (deg <= 120)))}
+
+
+def orientation_similarity(err):
+    """Mean (1 + cos(error)) / 2 of yaw errors (radians): AOS's term, every box alike (None
+    without errors)."""
+    err = np.asarray(err, np.float64).reshape(-1)
+    return float(np.mean((1.0 + np.cos(err)) / 2.0)) if err.size else None
 
 
 def footprint_error(pred, gt) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +218,9 @@ def matched_summary(records=None, pairs=None) -> dict:
         p, g = np.asarray(r["pred"]).reshape(-1, 7), np.asarray(r["gt"]).reshape(-1, 7)
         dl, dw = footprint_error(p, g)
         med = (lambda v: float(np.median(v)) if len(v) else None)  # noqa: E731
-        out[key] = {"n": int(len(p)), "gt": r["n_gt"], **yaw_summary(yaw_error(p[:, 6], g[:, 6])),
+        err = yaw_error(p[:, 6], g[:, 6])
+        out[key] = {"n": int(len(p)), "gt": r["n_gt"], **yaw_summary(err),
+                    "orientation_similarity": orientation_similarity(err),
                     "dl_median": med(dl), "dw_median": med(dw), "l_median": med(p[:, 3]),
                     "w_median": med(p[:, 4]), "l_gt_median": med(g[:, 3]),
                     "w_gt_median": med(g[:, 4])}
@@ -263,8 +278,9 @@ def eaa_summary(eaa: dict) -> dict:
             "orientation": aos / a2d if a2d else None}
 
 
-def verdict(eaa: dict) -> tuple[str, list]:
-    """``("pass" | "fail", reasons)`` of :func:`eaa_summary`'s numbers."""
+def verdict(eaa: dict, matched: dict | None = None) -> tuple[str, list]:
+    """``("pass" | "fail", reasons)`` of :func:`eaa_summary`'s numbers and
+    :func:`matched_summary`'s (its ``all`` row; none given: not checked)."""
     reasons = []
     if eaa["fit"] is None:
         reasons.append("no valid ground truth in the 8 frames")
@@ -275,6 +291,12 @@ def verdict(eaa: dict) -> tuple[str, list]:
             reasons.append("no 2D AP: orientation unknown")
     elif eaa["orientation"] < ORIENT_MIN:
         reasons.append(f"wrong yaw: AOS / 2D AP {eaa['orientation']:.2f} < {ORIENT_MIN}")
+    every = (matched or {}).get("all") or {}
+    os_ = every.get("orientation_similarity")
+    if os_ is not None and os_ < ORIENT_MIN:
+        reasons.append(f"wrong yaw of the matched boxes: orientation similarity {os_:.2f} < "
+                       f"{ORIENT_MIN} ({every.get('yaw_180_frac', 0):.0%} 180° off, "
+                       f"{every.get('yaw_90_frac', 0):.0%} 90° off)")
     return ("fail" if reasons else "pass"), reasons
 
 
@@ -551,9 +573,10 @@ def evaluate(model, cfg, probe: "Probe", device: str = "cpu") -> dict:
     scores = score_records(recs)
     probes = probe.summary()
     eaa = eaa_summary(scores["EAA"])
-    v, reasons = verdict(eaa)
     kind = "fusion" if probe.stages else "maps"
     pairs = matched_pairs(recs)
+    matched = matched_summary(pairs=pairs)
+    v, reasons = verdict(eaa, matched)
     magnitude = {"of": "sampled features entering the decoder fusion" if probe.stages
                  else probe.maps_of,
                  "steps": {ph: _stage_mean(d.get(kind)) for ph, d in probes.items()
@@ -566,7 +589,7 @@ def evaluate(model, cfg, probe: "Probe", device: str = "cpu") -> dict:
         "verdict": v, "reasons": reasons, "fit": eaa["fit"], "orientation": eaa["orientation"],
         "EAA": eaa["classes"], "EAA_mAP": scores["EAA"]["mAP_3d_R11"],
         "EAA_mAOS": scores["EAA"]["mAOS_R11"], "max_mAP": scores["EAA"]["max_mAP_3d_R11"],
-        "grounding": scores["grounding"], "matched": matched_summary(pairs=pairs),
+        "grounding": scores["grounding"], "matched": matched,
         "matched_pairs": pairs,
         "magnitude": magnitude, "gates": gates, "gates_at_steps":
             {ph: d["gates"] for ph, d in probes.items() if d.get("gates") and ph != "eval"},
@@ -636,10 +659,20 @@ def _mods(d, fmt="{:.2f}") -> str:
     return " ".join(f"{short.get(m, m)} {_f(v, fmt)}" for m, v in d.items())
 
 
+def _short(reason: str) -> str:
+    """A verdict's reason as the table writes it."""
+    for start, short in (("cannot fit", f"AP / cap < {FIT_MIN}"),
+                         ("wrong yaw of the matched", f"matched OS < {ORIENT_MIN}"),
+                         ("wrong yaw", f"AOS / 2D AP < {ORIENT_MIN}")):
+        if reason.startswith(start):
+            return short
+    return reason
+
+
 def table_markdown(results: dict) -> str:
     """The health table of a results file (one row a system)."""
     head = ("| System | steps | AP / cap | Car AP / cap | AOS / 2D AP | Car AOS / 2D AP | "
-            "yaw err. median (°) | 180° off | 90° off | \\|Δl\\| / \\|Δw\\| (m) | "
+            "matched OS | yaw err. median (°) | 180° off | 90° off | \\|Δl\\| / \\|Δw\\| (m) | "
             "mean \\|O_m\\| step 0 → 200 | gates (last layer) | zero grad at step 0 | verdict |")
     rows = [head, "|" + "---|" * head.count(" | ") + "---|"]
     order = {n: i for i, n in enumerate(SYSTEMS)}
@@ -665,13 +698,13 @@ def table_markdown(results: dict) -> str:
                          f"{_mods(sampled.get(tag), '{:.1f}')})")
         if (r.get("magnitude") or {}).get("of", "").startswith(("BEV", "sensor", "encoder")):
             mag_cell += " (maps)"
-        verdict_cell = r.get("verdict", "?") + (f": {'; '.join(r['reasons'])}"
+        verdict_cell = r.get("verdict", "?") + (f": {', '.join(map(_short, r['reasons']))}"
                                                 if r.get("reasons") else "")
         rows.append(" | ".join([
             f"| {name}", str(r.get("steps")), _f(r.get("fit")),
             f"{_f(car.get('AP'), '{:.1f}')} / {_f(car.get('cap'), '{:.1f}')}" if car else "n/a",
             _f(r.get("orientation")), _f(car.get("orientation")) if car else "n/a",
-            _f(m.get("yaw_median_deg"), "{:.1f}"), _f(m.get("yaw_180_frac"), "{:.0%}"),
+            _f(m.get("orientation_similarity")), _f(m.get("yaw_median_deg"), "{:.1f}"), _f(m.get("yaw_180_frac"), "{:.0%}"),
             _f(m.get("yaw_90_frac"), "{:.0%}"),
             f"{_f(m.get('dl_median'))} / {_f(m.get('dw_median'))}" + (f" ({m.get('n')} of {m.get('gt')})" if m else ""),
             mag_cell, _mods(last_gate), _f(zg.get("fraction"), "{:.1%}"), verdict_cell]) + " |")
@@ -760,6 +793,8 @@ def main(argv=None) -> int:
         results["systems"][key] = rec
         results["protocol"] = {k: proto[k] for k in ("frames", "root", "train_ids")}
         results["criteria"] = {"fit_min": FIT_MIN, "orientation_min": ORIENT_MIN,
+                               "orientation_checks": ["AOS / 2D AP (R11, EAA)",
+                                                      "matched boxes' orientation similarity"],
                                "match_dist_m": MATCH_DIST, "classes": list(EVAL_CLASSES),
                                "before": list(BEFORE)}
         results["machine"] = machine()

@@ -77,7 +77,7 @@ def test_matched_summary_per_class_and_over_all():
     assert list(s) == ["all", "Car", "Pedestrian"]
     assert s["Car"]["n"] == 1 and s["Car"]["gt"] == 1 and s["Pedestrian"]["n"] == 0
     assert s["Car"]["yaw_median_deg"] == pytest.approx(180.0)
-    assert s["Car"]["yaw_180_frac"] == 1.0
+    assert s["Car"]["yaw_180_frac"] == 1.0 and s["Car"]["orientation_similarity"] == pytest.approx(0.0)
     assert (s["Car"]["dl_median"], s["Car"]["dw_median"]) == pytest.approx((2.0, 2.0))
     assert s["all"]["gt"] == 2 and s["Pedestrian"]["yaw_median_deg"] is None
 
@@ -129,6 +129,16 @@ def test_eaa_summary_and_verdict():
     unfit = health.eaa_summary({"Car": _cls(5.0, 36.4, 36.4, 36.0, 15)})
     assert health.verdict(unfit)[1][0].startswith("cannot fit")
     assert health.verdict(health.eaa_summary({}))[0] == "fail"
+    # the matched boxes' orientation: a fifth reversed fails though AOS / 2D AP passes
+    matched = {"all": {"orientation_similarity": 0.8, "yaw_180_frac": 0.2, "yaw_90_frac": 0.0}}
+    v, why = health.verdict(good, matched)
+    assert v == "fail" and why[0].startswith("wrong yaw of the matched boxes")
+    assert health.verdict(good, {"all": {"orientation_similarity": 0.95}}) == ("pass", [])
+
+
+def test_orientation_similarity_is_aos_term_per_box():
+    assert health.orientation_similarity([0.0, math.pi, math.pi / 2]) == pytest.approx(0.5)
+    assert health.orientation_similarity([]) is None
 
 
 def test_system_configs_follow_the_claims_benchmark():
