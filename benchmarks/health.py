@@ -133,6 +133,10 @@ def yaw_summary(err) -> dict:
             "yaw_90_frac": float(np.mean((deg >= 60) & (deg <= 120)))}
 
 
+def _boxes(b) -> np.ndarray:
+    return np.asarray(b, np.float64).reshape(-1, 7)
+
+
 def orientation_similarity(err):
     """Mean (1 + cos(error)) / 2 of yaw errors (radians): AOS's term, every box alike (None
     without errors)."""
@@ -142,7 +146,7 @@ def orientation_similarity(err):
 
 def footprint_error(pred, gt) -> tuple[np.ndarray, np.ndarray]:
     """(|l - l_gt|, |w - w_gt|) of matched (N, 7) boxes."""
-    pred, gt = np.asarray(pred, np.float64).reshape(-1, 7), np.asarray(gt, np.float64).reshape(-1, 7)
+    pred, gt = _boxes(pred), _boxes(gt)
     return np.abs(pred[:, 3] - gt[:, 3]), np.abs(pred[:, 4] - gt[:, 4])
 
 
@@ -152,7 +156,7 @@ def match_boxes(pred, gt, max_dist: float = MATCH_DIST, pred_labels=None,
     a class when labels are given -> [(pred index, gt index)]: with ``scores`` the
     predictions in descending score each take the nearest free ground truth (as the
     evaluation's matching takes the best-scored box), else the nearest pair first."""
-    pred, gt = np.asarray(pred, np.float64).reshape(-1, 7), np.asarray(gt, np.float64).reshape(-1, 7)
+    pred, gt = _boxes(pred), _boxes(gt)
     if not len(pred) or not len(gt):
         return []
     d = np.linalg.norm(pred[:, None, :2] - gt[None, :, :2], axis=-1)
@@ -323,6 +327,8 @@ class Probe:
     (``sampled``), the fusion's gates (``gates``), and the per-modality maps (``maps``)."""
 
     def __init__(self, model):
+        import torch
+
         from t2s.models.decoder import CrossStage
         self.phase = None
         self.data = {}
@@ -340,7 +346,7 @@ class Probe:
         if not self.stages and fuser is not None and self.modalities:
             self.maps_of = "BEV maps entering the fuser"
             self.handles.append(fuser.register_forward_hook(self._fuser_hook))
-        elif getattr(model, "text_fpn", None) is not None and hasattr(model.text_fpn, "register_forward_hook"):
+        elif isinstance(getattr(model, "text_fpn", None), torch.nn.Module):
             self.maps_of = "sensor maps after the text FPN"
             self.handles.append(model.text_fpn.register_forward_hook(self._maps_hook))
         elif getattr(model, "encoders", None) is not None:
@@ -704,9 +710,11 @@ def table_markdown(results: dict) -> str:
             f"| {name}", str(r.get("steps")), _f(r.get("fit")),
             f"{_f(car.get('AP'), '{:.1f}')} / {_f(car.get('cap'), '{:.1f}')}" if car else "n/a",
             _f(r.get("orientation")), _f(car.get("orientation")) if car else "n/a",
-            _f(m.get("orientation_similarity")), _f(m.get("yaw_median_deg"), "{:.1f}"), _f(m.get("yaw_180_frac"), "{:.0%}"),
+            _f(m.get("orientation_similarity")), _f(m.get("yaw_median_deg"), "{:.1f}"),
+            _f(m.get("yaw_180_frac"), "{:.0%}"),
             _f(m.get("yaw_90_frac"), "{:.0%}"),
-            f"{_f(m.get('dl_median'))} / {_f(m.get('dw_median'))}" + (f" ({m.get('n')} of {m.get('gt')})" if m else ""),
+            f"{_f(m.get('dl_median'))} / {_f(m.get('dw_median'))}"
+            + (f" ({m.get('n')} of {m.get('gt')})" if m else ""),
             mag_cell, _mods(last_gate), _f(zg.get("fraction"), "{:.1%}"), verdict_cell]) + " |")
     return "\n".join(rows)
 

@@ -77,7 +77,8 @@ def test_matched_summary_per_class_and_over_all():
     assert list(s) == ["all", "Car", "Pedestrian"]
     assert s["Car"]["n"] == 1 and s["Car"]["gt"] == 1 and s["Pedestrian"]["n"] == 0
     assert s["Car"]["yaw_median_deg"] == pytest.approx(180.0)
-    assert s["Car"]["yaw_180_frac"] == 1.0 and s["Car"]["orientation_similarity"] == pytest.approx(0.0)
+    assert s["Car"]["yaw_180_frac"] == 1.0
+    assert s["Car"]["orientation_similarity"] == pytest.approx(0.0)
     assert (s["Car"]["dl_median"], s["Car"]["dw_median"]) == pytest.approx((2.0, 2.0))
     assert s["all"]["gt"] == 2 and s["Pedestrian"]["yaw_median_deg"] is None
 
