@@ -26,7 +26,10 @@ Run (the claims root: ``python -m t2s synth data/claims_synth --frames 2000 --se
     .venv/bin/python benchmarks/fixes.py --root data/claims_synth --out runs/fixes \\
         --arms TSFormer@R5 TSFormer@L+R5 TSFormer@C+L+R5 FUTR3D@C+L+R5 --seeds 0 1 2 --jobs 2
 
-``--report`` prints the table from the file. An arm whose ``before`` runs are not (yet) made
+Two more sides, each for one arm: ``text_fpn`` (TSFormer@R5 with the baselines' text
+injection, ``model.text_fpn=cross_attention``) and ``topk_warmup`` (TSFormer@C+L+R5 with
+SPMA's dense softmax for the first 200 steps, ``model.topk_warmup_steps=200``), each against
+``after``. ``--report`` prints the table from the file. An arm whose ``before`` runs are not (yet) made
 here may take them from the first runs of ``benchmarks/results/claims.json`` with
 ``--before-from-claims`` (marked ``"before_source": "claims.json"``: another revision, so
 such a pair is not an intervention at one revision).
@@ -59,7 +62,11 @@ ARMS = ("TSFormer@R5", "TSFormer@L+R5", "TSFormer@C+L+R5", "FUTR3D@C+L+R5")
 SIDES = ("before", "after")
 # one more side, TSFormer@R5 only: the fixed model with the baselines' text injection into its
 # sensor maps (model.text_fpn=cross_attention), what the paper's design leaves out
-EXTRA_SIDES = {"text_fpn": ["model.text_fpn=cross_attention"]}
+EXTRA_SIDES = {"text_fpn": ["model.text_fpn=cross_attention"],
+               # TSFormer@C+L+R5 only: the fixed model with SPMA's dense softmax for the first
+               # 200 steps, so that Top-K cannot shut a modality out before its branch learns
+               "topk_warmup": ["model.topk_warmup_steps=200"]}
+EXTRA_ARMS = {"text_fpn": "TSFormer@R5", "topk_warmup": "TSFormer@C+L+R5"}
 _lock = threading.Lock()
 
 
@@ -108,6 +115,10 @@ def summarise(res: dict, arms, seeds, claims_file: Path | None) -> None:
             if any(runs):
                 e[side] = [r["EAA_mAP"] if r else None for r in runs]
                 e[f"EAA_mAOS_{side}"] = [r["EAA_mAOS"] if r else None for r in runs]
+                gates = [((r.get("gates_by_cue") or {}).get("all")) for r in runs if r]
+                if gates and all(gates):
+                    e[f"gates_{side}"] = {m: float(np.mean([g[m] for g in gates]))
+                                          for m in gates[0]}
         if first and all(v is None for v in e["before"]):
             src = first["arms"].get(arm if arm in first["arms"] else claims.ALIASES.get(arm, arm))
             if src:
@@ -185,7 +196,7 @@ def markdown(res: dict) -> str:
                 lines.append(f"\n{arm} with {' '.join(EXTRA_SIDES[side])}: EAA mAP {cell(e[side])}"
                              f" against after {cell(e['after'])}")
     for arm, e in res["arms"].items():
-        for side in SIDES:
+        for side in (*SIDES, *EXTRA_SIDES):
             if e.get(f"gates_{side}"):
                 g = ", ".join(f"{m} {v:.2f}" for m, v in e[f"gates_{side}"].items())
                 lines.append(f"\n{arm} mean last-layer SPMA gates ({side}): {g}")
@@ -234,7 +245,7 @@ def main(argv=None) -> int:
     # experiment still has a pair of every arm)
     todo = [(arm, side, s) for s in a.seeds for arm in a.arms for side in a.sides
             if f"{arm}/{side}/seed{s}" not in res.get("runs", {})
-            and (side != "text_fpn" or arm == "TSFormer@R5")]
+            and EXTRA_ARMS.get(side, arm) == arm]
     print(f"{len(todo)} runs to make: " + ", ".join(f"{x[0]} {x[1]} {x[2]}" for x in todo), flush=True)
     with ThreadPoolExecutor(max(1, a.jobs)) as pool:
         for f in [pool.submit(run_one, arm, side, s, a, res, a.results) for arm, side, s in todo]:
