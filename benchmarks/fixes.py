@@ -223,10 +223,18 @@ def main(argv=None) -> int:
     p.add_argument("--before-from-claims", action="store_true",
                    help="arms without before runs take claims.json's first runs")
     p.add_argument("--report", action="store_true")
+    p.add_argument("--summarise", action="store_true",
+                   help="recompute the per-arm lists and goals of --results for --arms and "
+                        "--seeds from its runs (nothing trains), then print the table")
     a = p.parse_args(argv)
     a.claims = REPO / "benchmarks" / "results" / "claims.json" if a.before_from_claims else None
     res = load(a.results)
     if a.report:
+        print(markdown(res))
+        return 0
+    if a.summarise:
+        summarise(res, a.arms, a.seeds, a.claims)
+        atomic_write_json(a.results, res)
         print(markdown(res))
         return 0
     if not (a.root / "lidar" / "ImageSets").is_dir():
