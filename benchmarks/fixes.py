@@ -99,6 +99,8 @@ def load(path: Path) -> dict:
 def summarise(res: dict, arms, seeds, claims_file: Path | None) -> None:
     """The per-arm lists (seed order) and the goals, from the runs."""
     first = json.loads(claims_file.read_text()) if claims_file and claims_file.exists() else None
+    # every seed that has a run, not only this call's: a call for one seed keeps the others
+    seeds = sorted(set(seeds) | {int(k.rsplit("seed", 1)[1]) for k in res.get("runs", {})})
     out = {}
     for arm in arms:
         e = {"seeds": list(seeds)}
